@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from actors.calls import gather
-from actors.learner import UPDATE_COLUMNS
-from actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates
+from fedhub.actors.calls import gather
+from fedhub.actors.learner import UPDATE_COLUMNS
+from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates
 
 _TAG_SAMPLE = 0x5A
 _TAG_DIAG = 0xD1
@@ -69,7 +69,7 @@ class ClusterHead:
         self.retries: list[dict] = []
 
     def connect(self, explorers: list, learners: list) -> int:
-        """Wire this cluster's Explorer and Learner handles (built by actors.topology)."""
+        """Wire this cluster's Explorer and Learner handles (built by fedhub.actors.topology)."""
         if not explorers or not learners:
             raise ValueError("a cluster head needs at least one explorer and one learner")
         self.explorers, self.learners = list(explorers), list(learners)

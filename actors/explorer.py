@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from actors.messages import Collected
+from fedhub.actors.messages import Collected
 
 #: Episode ids are made unique across explorers and restarts: explorer uid, the round the
 #: incarnation first served, and the env's own episode number, packed in decimal digits.

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from actors.calls import gather
-from actors.messages import ClusterRound, Diagnosis, RoundResult
+from fedhub.actors.calls import gather
+from fedhub.actors.messages import ClusterRound, Diagnosis, RoundResult
 
 TERMS = ("fly", "train", "comm", "agg")
 _TAG_EVAL = 0xE7
@@ -52,7 +52,7 @@ class GlobalServer:
         self.completed = -1  # last completed round
 
     def connect(self, cluster_heads: list) -> int:
-        """Wire the cluster heads' handles (built by actors.topology)."""
+        """Wire the cluster heads' handles (built by fedhub.actors.topology)."""
         self.cluster_heads = list(cluster_heads)
         return len(self.cluster_heads)
 

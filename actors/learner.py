@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from actors.messages import LocalUpdates
+from fedhub.actors.messages import LocalUpdates
 
 #: The columns an update needs; the cluster head sends only these.
 UPDATE_COLUMNS = ("obs", "action", "reward", "next_obs", "done")

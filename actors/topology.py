@@ -13,10 +13,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from actors.cluster_head import ClusterHead
-from actors.explorer import Explorer
-from actors.global_server import GlobalServer
-from actors.learner import Learner
+from fedhub.actors.cluster_head import ClusterHead
+from fedhub.actors.explorer import Explorer
+from fedhub.actors.global_server import GlobalServer
+from fedhub.actors.learner import Learner
+
+
+#: The four role classes; their modules are what the forkserver preloads (derived, not retyped).
+ROLES = (Explorer, Learner, ClusterHead, GlobalServer)
+
+
+def role_modules() -> tuple[str, ...]:
+    """Import paths of the role classes' modules (`fedhub.actors.<role>`)."""
+    return tuple(cls.__module__ for cls in ROLES)
 
 
 @dataclass

@@ -29,12 +29,19 @@ from fedhub import config as config_mod
 
 CHECKPOINTS_KEPT = 2
 
-#: Modules the forkserver imports once; every actor (and every restart) starts with them loaded.
+#: Modules the forkserver imports once; every actor (and every restart) starts with them loaded
+#: (the role modules themselves are added from the classes, see `preload_modules`).
 #: scipy (via fedhub.metrics) and torch each cost ~1-2 s to import in a fresh process.
 PRELOAD = ("numpy", "torch", "scipy.stats", "fedhub.envs", "fedhub.energy", "fedhub.metrics",
            "fedhub.scheduler", "fedhub.rl.dqn", "fedhub.rl.replay", "fedhub.rl.fedavg",
-           "fedhub.rl.policy", "actors.explorer", "actors.learner", "actors.cluster_head",
-           "actors.global_server")
+           "fedhub.rl.policy")
+
+
+def preload_modules() -> tuple[str, ...]:
+    """What the forkserver preloads: PRELOAD plus the modules of the four role classes."""
+    from fedhub.actors import topology
+
+    return PRELOAD + topology.role_modules()
 
 
 class RunError(RuntimeError):
@@ -180,7 +187,7 @@ def _init_system(run_dir: Path, cfg: config_mod.Config):
     r = cfg.runtime
     return rt.init(str(run_dir), mode=r.mode, heartbeat_interval=r.heartbeat_interval_s,
                    heartbeat_liveness=r.liveness, start_method=r.start_method,
-                   preload=PRELOAD,
+                   preload=preload_modules(),
                    threads_per_actor=r.torch_threads)
 
 
@@ -195,8 +202,8 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
     `on_round(report)`: called after every completed round (progress lines, tests).
     `on_dispatch(round, system, topology)`: called right after a round was sent (fault injection).
     """
-    from actors import topology
-    from actors.messages import RoundResult
+    from fedhub.actors import topology
+    from fedhub.actors.messages import RoundResult
     from fedhub import runtime as rt
 
     run_dir = Path(run_dir)

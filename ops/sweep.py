@@ -204,7 +204,7 @@ def final_eval_seed(seed: int, t: int) -> int:
     """The seed of the system's evaluation at round t (actors/global_server.py, `evaluate`)."""
     import numpy as np
 
-    from actors.global_server import _TAG_EVAL
+    from fedhub.actors.global_server import _TAG_EVAL
 
     return int(np.random.default_rng([int(seed), _TAG_EVAL, int(t)]).integers(2**31))
 

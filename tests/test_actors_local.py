@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actors.cluster_head import split
-from actors.explorer import Explorer
-from actors.learner import Learner
+from fedhub.actors.cluster_head import split
+from fedhub.actors.explorer import Explorer
+from fedhub.actors.learner import Learner
 from fedhub import config, metrics, run
 from fedhub.rl import dqn
 
@@ -157,7 +157,7 @@ def test_graceful_stop_writes_a_checkpoint_and_resume_completes(tmp_path):
 
 
 def test_checkpoint_round_trips_the_global_model(tmp_path):
-    from actors.global_server import GlobalServer
+    from fedhub.actors.global_server import GlobalServer
 
     cfgd = config.to_dict(_cfg())
     spec = Explorer("pd_chem", {}, 1, 1, 0, 0).spec()
@@ -173,7 +173,7 @@ def test_checkpoint_round_trips_the_global_model(tmp_path):
 
 
 def test_messages_are_versioned_and_checked():
-    from actors.messages import LocalUpdates, MessageError
+    from fedhub.actors.messages import LocalUpdates, MessageError
 
     wire = LocalUpdates({"l0.bias": np.zeros((2, 3))}, np.zeros((2, 4)), np.zeros(2)).to_wire()
     assert LocalUpdates.from_wire(wire).loss.shape == (2,)
@@ -196,8 +196,8 @@ class ShortExplorer(Explorer):
 
 def test_cluster_head_verifies_the_budget_and_reports_a_shortfall(tmp_path):
     # Prepare: one cluster head wired to a short explorer and a learner (local mode).
-    from actors.cluster_head import ClusterHead
-    from actors.messages import ClusterRound
+    from fedhub.actors.cluster_head import ClusterHead
+    from fedhub.actors.messages import ClusterRound
     from fedhub import runtime as rt
     from fedhub.scheduler import Scheduler
 

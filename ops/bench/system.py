@@ -81,7 +81,7 @@ def _load(path: str, mode: str, extra: list[str]) -> config.Config:
 
 def paired(cfg_path: str, rounds: int) -> dict:
     """Alternate rounds on a local and a process system of the same config."""
-    from actors import topology
+    from fedhub.actors import topology
     from fedhub import runtime as rt
 
     cfg_l, cfg_p = _load(cfg_path, "local", []), _load(cfg_path, "process", [])
@@ -105,7 +105,7 @@ def paired(cfg_path: str, rounds: int) -> dict:
 
 def process_round(cfg_path: str, rounds: int, extra: list[str]) -> float:
     """Median process-mode round time (s) of a fresh system, first round excluded."""
-    from actors import topology
+    from fedhub.actors import topology
     from fedhub import runtime as rt
 
     cfg = _load(cfg_path, "process", extra)
