@@ -18,7 +18,6 @@ from fedhub.actors.explorer import Explorer
 from fedhub.actors.global_server import GlobalServer
 from fedhub.actors.learner import Learner
 
-
 #: The four role classes; their modules are what the forkserver preloads (derived, not retyped).
 ROLES = (Explorer, Learner, ClusterHead, GlobalServer)
 

@@ -202,9 +202,9 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
     `on_round(report)`: called after every completed round (progress lines, tests).
     `on_dispatch(round, system, topology)`: called right after a round was sent (fault injection).
     """
+    from fedhub import runtime as rt
     from fedhub.actors import topology
     from fedhub.actors.messages import RoundResult
-    from fedhub import runtime as rt
 
     run_dir = Path(run_dir)
     if stop is None:

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fedhub import config, metrics, run
 from fedhub.actors.cluster_head import split
 from fedhub.actors.explorer import Explorer
 from fedhub.actors.learner import Learner
-from fedhub import config, metrics, run
 from fedhub.rl import dqn
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -196,9 +196,9 @@ class ShortExplorer(Explorer):
 
 def test_cluster_head_verifies_the_budget_and_reports_a_shortfall(tmp_path):
     # Prepare: one cluster head wired to a short explorer and a learner (local mode).
+    from fedhub import runtime as rt
     from fedhub.actors.cluster_head import ClusterHead
     from fedhub.actors.messages import ClusterRound
-    from fedhub import runtime as rt
     from fedhub.scheduler import Scheduler
 
     cfgd = config.to_dict(_cfg("topology.clusters=1", "topology.learner_procs=1"))

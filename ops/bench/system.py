@@ -81,8 +81,8 @@ def _load(path: str, mode: str, extra: list[str]) -> config.Config:
 
 def paired(cfg_path: str, rounds: int) -> dict:
     """Alternate rounds on a local and a process system of the same config."""
-    from fedhub.actors import topology
     from fedhub import runtime as rt
+    from fedhub.actors import topology
 
     cfg_l, cfg_p = _load(cfg_path, "local", []), _load(cfg_path, "process", [])
     with tempfile.TemporaryDirectory(prefix="fedhub-bench-") as dl, \
@@ -105,8 +105,8 @@ def paired(cfg_path: str, rounds: int) -> dict:
 
 def process_round(cfg_path: str, rounds: int, extra: list[str]) -> float:
     """Median process-mode round time (s) of a fresh system, first round excluded."""
-    from fedhub.actors import topology
     from fedhub import runtime as rt
+    from fedhub.actors import topology
 
     cfg = _load(cfg_path, "process", extra)
     with tempfile.TemporaryDirectory(prefix="fedhub-bench-") as d, run._init_system(Path(d), cfg) as s:
