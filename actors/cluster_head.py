@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fedhub.actors.calls import gather
 from fedhub.actors.learner import UPDATE_COLUMNS
 from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates
+from fedhub.runtime import gather
 
 _TAG_SAMPLE = 0x5A
 _TAG_DIAG = 0xD1

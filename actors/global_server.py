@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fedhub.actors.calls import gather
 from fedhub.actors.messages import ClusterRound, Diagnosis, RoundResult
+from fedhub.runtime import gather
 
 TERMS = ("fly", "train", "comm", "agg")
 _TAG_EVAL = 0xE7

@@ -58,7 +58,8 @@ def build(system, cfg: dict, run_dir: str | None, timeout: float = 120.0) -> Top
     from fedhub import runtime as rt
 
     top, rtc = cfg["topology"], cfg["runtime"]
-    restart = rt.Restart(max_restarts=int(rtc["max_restarts"]))
+    restart = rt.Restart(intensity=int(rtc.get("restart_intensity", 20)),
+                         period=float(rtc.get("restart_period_s", 10.0)))
     n_clusters = int(top["clusters"])
     n_exp = int(top["explorer_procs"])
     per_proc = int(top["explorer_uavs"]) // n_exp
@@ -88,7 +89,7 @@ def build(system, cfg: dict, run_dir: str | None, timeout: float = 120.0) -> Top
             for i in range(int(top["learner_procs"]))])
     # The cluster heads and the server hold the run's state (replay, θ): a restart would lose it,
     # so they are not restarted; the driver resumes from the last checkpoint instead.
-    no_restart = rt.Restart(max_restarts=0)
+    no_restart = rt.Restart(intensity=0)
     heads = [system.spawn(ClusterHead, name=f"cluster-head-c{c}", args=(c, cfg, spec, run_dir),
                           restart=no_restart, labels={"role": "cluster_head", "cluster": str(c)})
              for c in range(n_clusters)]

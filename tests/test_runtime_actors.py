@@ -128,7 +128,7 @@ def test_pid_and_modes(system):
 
 
 def test_kill_restarts_with_fresh_state_and_hook(system):
-    h = system.spawn(Counter, name="c0", args=(5,), restart=rt.Restart(1, on_restart="on_restart"))
+    h = system.spawn(Counter, name="c0", args=(5,), restart=rt.Restart(intensity=1, on_restart="on_restart"))
     rt.get(h.add.remote(10), timeout=5)
     with system.subscribe(["actor_restarted"]) as events:
         system.kill("c0")
@@ -144,10 +144,10 @@ def test_run_dir_files_and_emit(system):
         system.emit("custom", x=1)
         assert events.get(timeout=5)["x"] == 1
     rows = system.actors()
-    assert [(r["name"], r["role"], r["cluster"], r["state"]) for r in rows] == \
-        [("c0", "learner", "0", "alive")]
-    assert set(rows[0]) >= {"name", "role", "cluster", "pid", "state", "restarts",
-                            "last_heartbeat"}
+    assert [(r["name"], r["labels"], r["state"]) for r in rows] == \
+        [("c0", {"role": "learner", "cluster": "0"}, "alive")]
+    assert set(rows[0]) >= {"name", "labels", "pid", "state", "restarts", "last_heartbeat"}
+    assert not {"role", "cluster"} & set(rows[0])  # the runtime knows no domain keys
     system.close()
     table = json.loads((system.run_dir / "actors.json").read_text())
     assert [(r["name"], r["state"]) for r in table] == [("c0", "stopped")]

@@ -75,7 +75,7 @@ def test_sigstop_is_detected_by_heartbeat_and_restarted(system, request):
         pending = h.add.remote(1)  # queued behind the frozen process
         died = events.wait_for("actor_died", timeout=30, name="frozen")
         events.wait_for("actor_restarted", timeout=30, name="frozen")
-    assert "heartbeat" in died["reason"]
+    assert "stopped (process state T)" in died["reason"]
     with pytest.raises(rt.ActorDiedError):
         rt.get(pending, timeout=30)
     assert rt.get(h.add.remote(5), timeout=10) == 5
@@ -84,7 +84,7 @@ def test_sigstop_is_detected_by_heartbeat_and_restarted(system, request):
 
 
 def test_restart_budget_exhausted_gives_up(system):
-    h = system.spawn(Counter, name="c0", restart=rt.Restart(max_restarts=1))
+    h = system.spawn(Counter, name="c0", restart=rt.Restart(intensity=1, period=60.0))
     with system.subscribe(["actor_restarted", "actor_gave_up"]) as events:
         system.kill("c0")
         events.wait_for("actor_restarted", timeout=20, name="c0")
@@ -92,6 +92,7 @@ def test_restart_budget_exhausted_gives_up(system):
         system.kill("c0")
         gave_up = events.wait_for("actor_gave_up", timeout=20, name="c0")
     assert gave_up["restarts"] == 1
+    assert gave_up["reason"].startswith("intensity exceeded: 1 restarts in 60 s")
     with pytest.raises(rt.ActorDiedError, match="gave up"):
         rt.get(h.add.remote(1), timeout=10)
     assert {r["name"]: r["state"] for r in system.actors()} == {"c0": "gave_up"}

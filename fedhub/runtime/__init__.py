@@ -2,7 +2,7 @@
 
     from fedhub import runtime as rt
     with rt.init(run_dir, mode="process") as system:
-        h = system.spawn(Counter, name="c0", args=(1,), restart=rt.Restart(max_restarts=3))
+        h = system.spawn(Counter, name="c0", args=(1,), restart=rt.Restart(intensity=3))
         assert rt.get(h.add.remote(2), timeout=5) == 3
 
 Domain-free: it knows nothing of RL or UAVs. See docs/runtime.md.
@@ -10,7 +10,8 @@ Domain-free: it knows nothing of RL or UAVs. See docs/runtime.md.
 
 from __future__ import annotations
 
-from fedhub.runtime.client import Future, get, retry, wait
+from fedhub.runtime import actor, client, process
+from fedhub.runtime.client import Future, gather, get, retry, wait
 from fedhub.runtime.errors import (
     ActorDiedError,
     ActorRuntimeError,
@@ -21,20 +22,39 @@ from fedhub.runtime.errors import (
     SpawnError,
 )
 from fedhub.runtime.handle import ActorHandle
+from fedhub.runtime.local import LocalSystem
+from fedhub.runtime.process import ProcessSystem
 from fedhub.runtime.runlog import Subscription
-from fedhub.runtime.system import LocalSystem, ProcessSystem, Restart, System, init
+from fedhub.runtime.system import Restart, System
+
+
+def init(run_dir, mode: str = "process", **options) -> System:
+    """Start a runtime system whose files live in `run_dir`; use it as a context manager.
+
+    `mode="process"`: one OS process per actor, supervised by this process. Options:
+    transport ("ipc"|"tcp"), host, curve_keys (dir from `fedhub keys`), heartbeat_interval (s),
+    heartbeat_liveness (beats an actor may miss, without CPU progress, before it is declared
+    stopped or hung), grace_period (s), start_timeout (s), max_message_bytes, preload (modules
+    the forkserver imports once, e.g. ("torch",), so restarts are fast), start_method
+    ("forkserver"|"spawn"), threads_per_actor, capture_output (child stdout/stderr to
+    run_dir/logs/<name>.log), handle_signals.
+    `mode="local"`: actors run in this process, same API (options ignored).
+    """
+    if mode == "process":
+        return ProcessSystem(run_dir, **options)
+    if mode == "local":
+        return LocalSystem(run_dir, **options)
+    raise ValueError(f"mode must be 'process' or 'local', got {mode!r}")
 
 
 def emit(kind: str, **fields) -> None:
     """Append an application event to the running system's events stream, from the supervisor
     process or from inside an actor."""
-    from fedhub.runtime import actor, system
-
     if actor.emit_from_actor(kind, fields):
         return
-    s = system._open_process_system
-    if s is None and len(system._local_systems) == 1:
-        s = next(iter(system._local_systems.values()))
+    s = process.current()
+    if s is None and len(client.local_systems) == 1:
+        s = next(iter(client.local_systems.values()))
     if s is None or s.closed:
         raise RuntimeError("rt.emit: no open runtime system in this process")
     s.emit(kind, **fields)
@@ -43,5 +63,5 @@ def emit(kind: str, **fields) -> None:
 __all__ = [
     "ActorDiedError", "ActorHandle", "ActorRuntimeError", "CodecError", "Future", "GetTimeout",
     "LocalSystem", "ProcessSystem", "ProtocolError", "RemoteError", "Restart", "SpawnError",
-    "Subscription", "System", "emit", "get", "init", "retry", "wait",
+    "Subscription", "System", "emit", "gather", "get", "init", "retry", "wait",
 ]

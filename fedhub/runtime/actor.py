@@ -355,7 +355,7 @@ def child_main(spec_bytes: bytes) -> None:
         server.obj = cls(*args[0], **args[1])
         hook = spec.get("on_restart")
         if spec["incarnation"] > 0 and hook:
-            getattr(server.obj, hook)(spec["incarnation"])
+            getattr(server.obj, hook)(spec["restarts"])
     except Exception:
         fail("constructor")
     try:

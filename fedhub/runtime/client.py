@@ -12,7 +12,7 @@ import itertools
 import os
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 
 import msgpack
 import zmq
@@ -284,6 +284,20 @@ def _slice(deadline: float | None) -> int:
     return max(0, min(_POLL_SLICE_MS, int((deadline - time.monotonic()) * 1000) + 1))
 
 
+# -- local mode: systems of this process by id (a `local://<id>/<name>` handle routes here) ----
+local_systems: dict = {}
+
+
+def call_local(handle, method: str, args, kwargs, reply: bool):
+    """Run a call on a `local://` handle in the local-mode system that owns the actor."""
+    system_id, _, name = handle.address[len("local://"):].partition("/")
+    system = local_systems.get(system_id)
+    if system is None:
+        err = ActorDiedError(handle.name, "is not running (its local system is closed)")
+        return _resolved(handle.name, error=err) if reply else None
+    return system.call(name, method, args, kwargs, reply)
+
+
 # -- the process-wide client -------------------------------------------------------------
 _client: Client | None = None
 _client_lock = threading.Lock()
@@ -416,3 +430,26 @@ def retry(make_call, timeout: float | None = None, attempts: int = 3):
             fut._client.wait_alive(fut.actor, deadline)
     raise AssertionError("unreachable")
 
+
+
+def gather(calls: Sequence[Callable[[], Future]], timeout: float | None, attempts: int = 0,
+           on_retry: Callable[[int, BaseException], None] | None = None) -> list:
+    """Fan out: send every call at once, then collect the replies in order.
+
+    `calls[i]()` must send the i-th call and return its future (e.g. `lambda: h.m.remote(x)`),
+    so it can be re-sent. A call whose actor died (`ActorDiedError`) is re-sent once the actor
+    restarted (`retry`, with `attempts` more tries; 0: raise at once); the dead incarnation's
+    reply never reached us, so nothing is counted twice. `on_retry(i, error)` is told about
+    every such retry. `timeout` applies to each reply (and to each retry)."""
+    futures = [call() for call in calls]
+    out = []
+    for i, fut in enumerate(futures):
+        try:
+            out.append(get(fut, timeout=timeout))
+        except ActorDiedError as exc:
+            if attempts <= 0:
+                raise
+            if on_retry is not None:
+                on_retry(i, exc)
+            out.append(retry(calls[i], timeout=timeout, attempts=attempts))
+    return out

@@ -183,7 +183,5 @@ codec.register_handle(ActorHandle, ActorHandle.from_wire)
 def _dispatch(handle: ActorHandle, method: str, args, kwargs, reply: bool):
     addr = handle.address
     if addr.startswith("local://"):
-        from fedhub.runtime import local
-
-        return local.call(handle, method, args, kwargs, reply)
+        return _client.call_local(handle, method, args, kwargs, reply)
     return _client.get_client().call(handle, method, args, kwargs, reply)

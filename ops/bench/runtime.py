@@ -98,7 +98,7 @@ def compare(system, tmp: str, n_ping: int, n_big: int, rounds: int = 5) -> dict:
 
 def restart_times(system, n: int) -> list[float]:
     """Seconds from `actor_died` (death detected) to the first successful call afterwards."""
-    h = system.spawn(TorchActor, name="torchy", restart=rt.Restart(max_restarts=-1))
+    h = system.spawn(TorchActor, name="torchy", restart=rt.Restart(intensity=1000, period=1.0))
     out = []
     with system.subscribe(["actor_died"]) as events:
         for _ in range(n):
