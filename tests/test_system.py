@@ -157,7 +157,7 @@ def test_every_actor_ran_in_its_own_process(process_run):
     actors = json.loads((run_dir / "actors.json").read_text())
     roles = {}
     for a in actors:
-        roles.setdefault(a["role"], []).append(a["pid"])
+        roles.setdefault(a["labels"]["role"], []).append(a["pid"])
     c = cfg.topology.clusters
     assert {r: len(p) for r, p in roles.items()} == {
         "explorer": c * cfg.topology.explorer_procs, "learner": c * cfg.topology.learner_procs,

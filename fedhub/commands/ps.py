@@ -26,7 +26,9 @@ def rows(run_dir: Path, now: float | None = None) -> list[dict]:
     for a in actors:
         hb = a.get("last_heartbeat")
         age = round(now - hb, 3) if isinstance(hb, (int, float)) else None
-        out.append({"name": a.get("name"), "role": a.get("role"), "cluster": a.get("cluster"),
+        labels = a.get("labels") or {}
+        out.append({"name": a.get("name"), "role": labels.get("role"),
+                    "cluster": labels.get("cluster"),
                     "pid": a.get("pid"), "state": a.get("state"), "restarts": a.get("restarts", 0),
                     "heartbeat_age_s": age})
     return out

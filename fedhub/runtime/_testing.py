@@ -54,6 +54,17 @@ class Counter:
         time.sleep(seconds)
         return seconds
 
+    def spin_holding_gil(self, n: int) -> int:
+        """Burn CPU in one C call that never releases the GIL (the heartbeat thread starves)."""
+        return sum(range(n))
+
+    def sleep_holding_gil(self, seconds: int) -> int:
+        """Block in C with the GIL held and no CPU used: a hung process (libc sleep via PyDLL,
+        which, unlike CDLL, does not release the GIL)."""
+        import ctypes
+
+        return ctypes.PyDLL(None).sleep(int(seconds))
+
     def block(self, seconds: float) -> str:
         """Announce the call has started (an event), then block: for kill-mid-call tests."""
         rt.emit("call_started", pid=os.getpid())
