@@ -33,7 +33,8 @@ _REJECT_EVENT_EVERY_S = 1.0  # rate limit of rejected_input events (the count is
 # Plain flag values; more parts are detected with `Frame.more` (see client.py).
 _NOBLOCK = zmq.NOBLOCK
 _SNDMORE = zmq.SNDMORE
-_send = client_mod._send  # the backend's send, without the sugar wrapper
+_is_call_header = protocol.is_call_header
+_FRAMES_CAP = codec.MAX_FRAMES + 2  # routing id + header + array frames
 
 
 def _limit_threads(n: int) -> None:
@@ -97,6 +98,7 @@ class _Server:
         self.ctx = ctx
         self.push = push
         self.max_bytes = spec["max_message_bytes"]
+        self.max_header = codec.header_limit(self.max_bytes)
         self.rejected = 0
         self.stats: dict = {}
         self._last_reject_event = 0.0
@@ -190,11 +192,25 @@ class _Server:
         if len(frames) < 2:
             self.reject("message without a header frame")
             return
-        size = len(frames[1]) if len(frames) == 2 else sum(len(f) for f in frames[1:])
-        if size > self.max_bytes:
-            self.reject(f"message of {size} bytes exceeds max_message_bytes={self.max_bytes}")
+        # Bounded before any decoding: frame count, total size, header size, envelope prefix.
+        head = frames[1]
+        if len(frames) >= _FRAMES_CAP:
+            self.reject(f"message of more than {codec.MAX_FRAMES} array frames")
             self.reply_error(ident, None, "MessageTooLarge",
-                             f"{size} bytes > max_message_bytes={self.max_bytes}")
+                             f"more than {codec.MAX_FRAMES} array frames")
+            return
+        size = len(head) if len(frames) == 2 else sum(len(f) for f in frames[1:])
+        if size > self.max_bytes or len(head) > self.max_header:
+            what = (f"message of {size} bytes exceeds max_message_bytes={self.max_bytes}"
+                    if size > self.max_bytes else f"header of {len(head)} bytes exceeds "
+                    f"{self.max_header} (max_message_bytes/{codec.HEADER_AMPLIFICATION})")
+            self.reject(what)
+            self.reply_error(ident, None, "MessageTooLarge", what)
+            return
+        if not _is_call_header(head):
+            self.reject("envelope does not start with v and kind='call'")
+            self.reply_error(ident, None, "ProtocolError", "an actor accepts only calls: the "
+                             f"header must start with v={protocol.VERSION}, kind='call'")
             return
         env = None
         try:
@@ -247,8 +263,8 @@ class _Server:
         if bufs:
             router.send_multipart([ident, hdr, *bufs], copy=False)
         else:
-            _send(router, ident, _SNDMORE)
-            _send(router, hdr)
+            router.send(ident, _SNDMORE)
+            router.send(hdr)
 
     def _bad_args(self, msg: protocol.Call) -> bool:
         """Did the TypeError come from calling with wrong arguments (not from inside)?"""
@@ -301,9 +317,10 @@ class _Server:
                 continue
             frames = [ident, head.bytes]  # identity, header (copied out: small)
             more = head.more
-            while more:  # array frames: zero-copy
+            while more:  # array frames: zero-copy; past the cap drained, not kept
                 f = router.recv(copy=False)
-                frames.append(f)
+                if len(frames) < _FRAMES_CAP:
+                    frames.append(f)
                 more = f.more
             handle(frames)
 

@@ -36,9 +36,6 @@ _DEATH_TOPICS = (b"actor_died", b"actor_gave_up", b"actor_started", b"actor_rest
 _NOBLOCK = zmq.NOBLOCK
 _call_envelope = protocol.call_envelope
 _zmq_poll = zmq.zmq_poll
-# The backend's send, bypassing the sugar wrapper (a Python frame and keyword arguments for
-# routing_id/group, which DEALER sockets never use); same semantics otherwise.
-_send = zmq.backend.Socket.send
 
 
 class Future:
@@ -165,7 +162,7 @@ class Client:
             if buffers:
                 sock.send_multipart([header, *buffers], copy=False)
             else:
-                _send(sock, header)
+                sock.send(header)
             return fut
 
     # -- receiving ----------------------------------------------------------------------

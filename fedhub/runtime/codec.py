@@ -22,6 +22,13 @@ import numpy as np
 
 from fedhub.runtime.errors import CodecError
 
+# Receive limits, tied to the configured maximum message size (see `limits`).
+MAX_FRAMES = 4096            # array frames of one message
+MIN_HEADER_BYTES = 1 << 16   # the header limit never drops below this
+# A msgpack byte can become ~64 bytes of Python objects (`\x80`: an empty dict); a header
+# limited to max/64 therefore decodes into at most about the maximum message size.
+HEADER_AMPLIFICATION = 64
+
 EXT_NDARRAY = 1
 EXT_TENSOR = 2
 EXT_HANDLE = 3
@@ -198,10 +205,19 @@ def _ext_hook(frames: Sequence):
 _NO_FRAMES_HOOK = _ext_hook(())  # the common case: a message without array frames
 
 
+def header_limit(max_message_bytes: int) -> int:
+    """The largest msgpack header accepted with messages of at most `max_message_bytes`."""
+    return max(MIN_HEADER_BYTES, max_message_bytes // HEADER_AMPLIFICATION)
+
+
 def decode(header, frames: Sequence = ()):
     """Decode a header produced by `encode`; `frames` are the raw buffers (bytes or zmq.Frame).
 
-    Arrays are views on the received frames (zero-copy, writable when the frame is)."""
+    Arrays are views on the received frames (zero-copy, writable when the frame is). Every
+    declared length is bounded by the header's own size (msgpack's defaults for `unpackb`:
+    a container cannot claim more elements than it has bytes), nesting by msgpack's stack
+    (1024 levels); anything else that fails is a `CodecError`. Receivers check the header's
+    size (`header_limit`) and the frame count (`MAX_FRAMES`) before calling this."""
     try:
         return msgpack.unpackb(
             header, ext_hook=_ext_hook(frames) if frames else _NO_FRAMES_HOOK, raw=False,

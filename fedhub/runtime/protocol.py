@@ -1,7 +1,8 @@
 """Wire envelopes: versioned, typed messages between callers, actors and the supervisor.
 
 A message on an actor socket is `[header, *buffers]` (a ROUTER sees the caller's routing id
-first). `header` is a msgpack map with at least `v` (`VERSION`) and `kind`:
+first). `header` is a msgpack map with at least `v` (`VERSION`) and `kind`, in that order first (an
+actor checks those bytes before it decodes anything else):
 
 - `call`  {id, method, args, kwargs, reply, inc}: run `method`; `reply=False` for `tell`;
   `inc` is the incarnation the caller addresses (an older one is refused with `STALE`)
@@ -21,7 +22,15 @@ from fedhub.runtime.errors import ProtocolError
 VERSION = 1
 # Error type of a call addressed to an earlier incarnation of a restarted actor: not run.
 STALE = "StaleIncarnation"
-_new = tuple.__new__
+# A call header is a msgpack fixmap (at most 15 entries) whose first entries are v=VERSION and
+# kind="call" (as `call_envelope` writes them): an actor checks these bytes before decoding.
+_CALL_AFTER_MAP = b"\xa1v" + bytes([VERSION]) + b"\xa4kind\xa4call"
+
+
+def is_call_header(header: bytes) -> bool:
+    """Does `header` start like a call envelope of this protocol version (no decoding)?"""
+    return len(header) > 12 and 0x80 <= header[0] <= 0x8F and \
+        header.startswith(_CALL_AFTER_MAP, 1)
 
 
 class Call(NamedTuple):
@@ -94,12 +103,11 @@ def parse(env: Any) -> Call | Reply | ErrorReply:
         inc = get("inc", 0)
         if not isinstance(inc, int):
             raise ProtocolError("call inc must be an integer")
-        # (tuple.__new__ is NamedTuple._make without its Python-level call: the hot path)
-        return _new(Call, (mid, method, args, kwargs, bool(get("reply", True)), inc))
+        return Call(mid, method, args, kwargs, bool(get("reply", True)), inc)
     if kind == "reply":
         if not isinstance(mid, int):
             raise ProtocolError("reply without an integer id")
-        return _new(Reply, (mid, get("value")))
+        return Reply(mid, get("value"))
     if kind == "error":
         return ErrorReply(mid, str(get("type", "Error")), str(get("message", "")),
                           str(get("traceback", "")))
