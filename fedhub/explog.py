@@ -30,15 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["COLLECTED", "LEARNED", "ExperienceLog", "LogDamaged", "Record", "read_records",
+__all__ = ["COLLECTED", "COMMITTED", "ExperienceLog", "LogDamaged", "Record", "read_records",
            "scan"]
 
 MAGIC = b"FHXLOG1\n"
 _REC = b"REC1"
 _HEADER = struct.Struct("<4sIqQI")
 COLLECTED = 1
-LEARNED = 2
-KIND_NAMES = {COLLECTED: "collected", LEARNED: "learned"}
+COMMITTED = 2
+KIND_NAMES = {COLLECTED: "collected", COMMITTED: "committed"}
 #: A record larger than this is damage (a round's transitions are a few hundred KB).
 MAX_RECORD_BYTES = 1 << 31
 
@@ -49,7 +49,7 @@ class LogDamaged(ValueError):
 
 @dataclass(frozen=True)
 class Record:
-    """One record: its kind (`COLLECTED`/`LEARNED`), round, arrays and byte offset in the file."""
+    """One record: its kind (`COLLECTED`/`COMMITTED`), round, arrays and byte offset in the file."""
 
     kind: int
     round: int

@@ -18,7 +18,7 @@ def _write(path, rounds=3):
     with explog.ExperienceLog(path, fsync=False) as log:
         for t in range(rounds):
             log.append(explog.COLLECTED, t, _rows(8, t))
-            log.append(explog.LEARNED, t, {"indices": np.arange(6).reshape(2, 3) + t,
+            log.append(explog.COMMITTED, t, {"indices": np.arange(6).reshape(2, 3) + t,
                                            "td_abs": np.ones((2, 3), np.float32)})
 
 
@@ -28,7 +28,7 @@ def test_records_round_trip_in_order(tmp_path):
     recs = list(explog.read_records(p))
     assert [(r.kind, r.round) for r in recs] == [(k, t) for t in range(3) for k in (1, 2)]
     np.testing.assert_array_equal(recs[2].arrays["obs"], _rows(8, 1)["obs"])
-    assert [r.round for r in explog.read_records(p, kinds=(explog.LEARNED,))] == [0, 1, 2]
+    assert [r.round for r in explog.read_records(p, kinds=(explog.COMMITTED,))] == [0, 1, 2]
 
 
 def test_every_torn_tail_is_tolerated_and_truncated_on_reopen(tmp_path):
@@ -48,7 +48,7 @@ def test_every_torn_tail_is_tolerated_and_truncated_on_reopen(tmp_path):
         # Reopening for append cuts the torn bytes, and new records follow the intact ones
         with explog.ExperienceLog(q, fsync=False) as log:
             assert log.truncated_bytes == cut - last
-            log.append(explog.LEARNED, 1, {"indices": np.zeros((1, 1), np.int64)})
+            log.append(explog.COMMITTED, 1, {"indices": np.zeros((1, 1), np.int64)})
         assert [(r.kind, r.round) for r in explog.read_records(q)][-2:] == [(1, 1), (2, 1)]
         assert not explog.scan(q).torn
 
