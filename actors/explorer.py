@@ -43,6 +43,7 @@ class Explorer:
         self.env_steps = 0
         self.produced = 0  # transitions (active rows) the env has produced
         self.delivered = 0
+        self._last: tuple[int, int, dict] | None = None  # (round, n, reply) of the last collect
 
     def spec(self) -> dict:
         """What the cluster head needs to build its replay: dims and metadata column dtypes."""
@@ -87,10 +88,16 @@ class Explorer:
 
     def collect(self, round_: int, params: dict, eps: float, n: int) -> dict:
         """Exactly `n` transitions (surplus of the last step carried over) plus the outcomes of
-        episodes whose final transition is among them, as a `Collected` message."""
+        episodes whose final transition is among them, as a `Collected` message.
+
+        Idempotent per round: asked again for the same round and n (a cluster head that died
+        before it logged the reply asks again after its restart), it returns the same reply, so
+        delivered transitions are never lost in transit nor flown twice."""
         n = int(n)
         if n < 0:
             raise ValueError(f"collect: n must be >= 0, got {n}")
+        if self._last is not None and self._last[:2] == (int(round_), n):
+            return self._last[2]
         if self._obs is None:
             self._start(round_)
         carried_in = self._n_pending
@@ -108,8 +115,10 @@ class Explorer:
             self._pending = [rest] if len(rest["action"]) else []
         self._n_pending -= n
         self.delivered += n
-        return Collected(out, episode_ends(out), int(carried_in), int(self._n_pending),
-                         int(self.env_steps)).to_wire()
+        reply = Collected(out, episode_ends(out), int(carried_in), int(self._n_pending),
+                          int(self.env_steps)).to_wire()
+        self._last = (int(round_), n, reply)
+        return reply
 
     def stats(self) -> dict:
         """Counters for tests and `fedhub ps`-style introspection."""

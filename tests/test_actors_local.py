@@ -57,7 +57,23 @@ def test_explorer_delivers_exactly_n_and_carries_the_surplus_over():
     assert len(keys) == 7 * 12
     assert stats["delivered"] == 84 and 0 <= stats["pending"] < 6
     assert stats["produced"] == stats["delivered"] + stats["pending"]
-    assert any(ex.collect(12, theta, 0.5, 7)["carried_in"] > 0 for _ in range(3))
+    assert any(ex.collect(r, theta, 0.5, 7)["carried_in"] > 0 for r in (12, 13, 14))
+
+
+def test_explorer_collect_is_idempotent_per_round():
+    # A cluster head that died before logging round r's reply asks again after its restart:
+    # it gets the same transitions, and the explorer does not fly (or lose) a second batch.
+    ex = Explorer("pd_chem", {}, 1, 3, seed=2, uid=0)
+    spec = ex.spec()
+    theta = dqn.init_params(spec["obs_dim"], spec["n_actions"], (16,), 0)
+    first = ex.collect(0, theta, 0.5, 9)
+    steps = ex.stats()["env_steps"]
+    again = ex.collect(0, theta, 0.5, 9)
+    assert again is first and ex.stats()["env_steps"] == steps and ex.stats()["delivered"] == 9
+    nxt = ex.collect(1, theta, 0.5, 9)["transitions"]  # the next round is new experience
+    assert not set(zip(nxt["episode_id"].tolist(), nxt["t"].tolist(), nxt["slot"].tolist())) & set(
+        zip(first["transitions"]["episode_id"].tolist(), first["transitions"]["t"].tolist(),
+            first["transitions"]["slot"].tolist()))
 
 
 def test_explorer_reports_episode_ends_with_their_final_transition():
