@@ -71,9 +71,10 @@ def test_explorer_collect_is_idempotent_per_round():
     again = ex.collect(0, theta, 0.5, 9)
     assert again is first and ex.stats()["env_steps"] == steps and ex.stats()["delivered"] == 9
     nxt = ex.collect(1, theta, 0.5, 9)["transitions"]  # the next round is new experience
-    assert not set(zip(nxt["episode_id"].tolist(), nxt["t"].tolist(), nxt["slot"].tolist())) & set(
-        zip(first["transitions"]["episode_id"].tolist(), first["transitions"]["t"].tolist(),
-            first["transitions"]["slot"].tolist()))
+
+    def ids(tr):
+        return set(zip(tr["episode_id"].tolist(), tr["t"].tolist(), tr["slot"].tolist(), strict=True))
+    assert not ids(nxt) & ids(first["transitions"])
 
 
 def test_explorer_reports_episode_ends_with_their_final_transition():
