@@ -1,0 +1,195 @@
+"""`fedhub verify`: check a run dir's invariants, the promise the reliability work makes.
+
+Whatever was killed or frozen during a run, its run dir must show:
+
+- every round once: global rows for rounds 0..n-1, each exactly once, in order, and one cluster
+  row per cluster and round;
+- the experience budget exact: every cluster row has `budget_used == budget == B`;
+- the experience log complete and consistent with the metrics: per cluster, each completed round
+  has exactly one `collected` record of B transitions and one `committed` record, and the UCR
+  recomputed from the logged minibatch indices equals the row's `ucr`;
+- no transition counted twice: the transition ids (`episode_id`, `t`) of a cluster's log are
+  unique;
+- checkpoints loadable: each checkpoint matches its manifest (sizes and checksums) and its
+  arrays load without pickle.
+
+`verify(run_dir)` returns a `Report`; the command prints it and exits 1 when anything is wrong.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fedhub import explog, rundir
+
+__all__ = ["Report", "verify"]
+
+
+@dataclass
+class Report:
+    """What was checked (`facts`) and what is wrong (`problems`, empty when the run is sound)."""
+
+    run_dir: str
+    problems: list[str] = field(default_factory=list)
+    facts: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def to_dict(self) -> dict:
+        return {"run_dir": self.run_dir, "ok": self.ok, "problems": self.problems, **self.facts}
+
+
+def _ucr(indices: np.ndarray) -> float:
+    from fedhub import metrics
+
+    return float(metrics.ucr(indices))
+
+
+def _check_rows(rep: Report, rows: list[dict], n_clusters: int, budget: int) -> tuple[int, dict]:
+    """Rounds once and in order, one row per cluster, budget exact; returns (rounds, ucr rows)."""
+    glob = [r for r in rows if r.get("kind") == "global"]
+    rounds = [int(r["round"]) for r in glob]
+    dup = sorted(t for t, n in collections.Counter(rounds).items() if n > 1)
+    if dup:
+        rep.problems.append(f"metrics: rounds {dup[:10]} have more than one global row")
+    if rounds != list(range(len(rounds))) and not dup:
+        rep.problems.append(f"metrics: global rows are not rounds 0..{len(rounds) - 1} in order "
+                            f"(first gap near round {next(i for i, t in enumerate(rounds) if t != i)})")
+    n = len(set(rounds))
+    per_round: dict[int, list[dict]] = collections.defaultdict(list)
+    for r in rows:
+        if r.get("kind") == "cluster":
+            per_round[int(r["round"])].append(r)
+    ucr_rows: dict[tuple[int, int], float | None] = {}
+    bad_budget = []
+    for t in range(n):
+        cl = per_round.get(t, [])
+        got = sorted(int(r["cluster"]) for r in cl)
+        if got != list(range(n_clusters)):
+            rep.problems.append(f"metrics: round {t} has cluster rows {got}, expected one per "
+                                f"cluster 0..{n_clusters - 1}")
+        for r in cl:
+            if int(r["budget"]) != budget or int(r["budget_used"]) != budget:
+                bad_budget.append((t, int(r["cluster"]), int(r["budget_used"])))
+            ucr_rows[(t, int(r["cluster"]))] = r.get("ucr")
+    extra = sorted(t for t in per_round if t >= n)
+    if extra:
+        rep.problems.append(f"metrics: cluster rows for rounds {extra[:10]} without a global row")
+    if bad_budget:
+        rep.problems.append(f"budget: {len(bad_budget)} cluster rounds did not use exactly B = "
+                            f"{budget} (first: round {bad_budget[0][0]}, cluster {bad_budget[0][1]}, "
+                            f"used {bad_budget[0][2]})")
+    return n, ucr_rows
+
+
+def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
+               ucr_rows: dict) -> dict:
+    """One cluster's log against the rows; returns its counts."""
+    from fedhub import experience
+
+    path = directory / experience.LOG_NAME
+    if not path.exists():
+        rep.problems.append(f"replay/c{c}: no experience log ({path.name})")
+        return {}
+    try:
+        scan = explog.scan(path)
+        records = list(explog.read_records(path))
+    except explog.LogDamaged as exc:
+        rep.problems.append(f"replay/c{c}: {exc}")
+        return {}
+    seen: dict[tuple[int, int], int] = {}
+    ids_total, dup_ids = 0, 0
+    ids: set[tuple[int, int]] = set()
+    for r in records:
+        key = (r.kind, r.round)
+        seen[key] = seen.get(key, 0) + 1
+        if r.kind == explog.COLLECTED and seen[key] == 1 and r.round < n_rounds:
+            ep, st = r.arrays.get("episode_id"), r.arrays.get("t")
+            if ep is None or st is None:
+                rep.problems.append(f"replay/c{c}: round {r.round}: transitions without ids")
+                continue
+            n = len(ep)
+            if n != budget:
+                rep.problems.append(f"replay/c{c}: round {r.round} logged {n} transitions, B = {budget}")
+            for pair in zip(ep.tolist(), st.tolist(), strict=True):
+                if pair in ids:
+                    dup_ids += 1
+                ids.add(pair)
+            ids_total += n
+    twice = sorted({t for (k, t), m in seen.items() if m > 1})
+    if twice:
+        rep.problems.append(f"replay/c{c}: rounds {twice[:10]} logged more than once")
+    if dup_ids:
+        rep.problems.append(f"replay/c{c}: {dup_ids} transitions logged twice (same episode_id, t)")
+    for t in range(n_rounds):
+        for kind in (explog.COLLECTED, explog.COMMITTED):
+            if (kind, t) not in seen:
+                rep.problems.append(f"replay/c{c}: round {t} has no {explog.KIND_NAMES[kind]} record")
+    ucr_bad = []
+    for r in records:
+        if r.kind != explog.COMMITTED or r.round >= n_rounds:
+            continue
+        idx = r.arrays.get("indices")
+        want = ucr_rows.get((r.round, c))
+        got = _ucr(idx) if idx is not None and idx.size else None
+        if (want is None) != (got is None) or (got is not None and abs(got - float(want)) > 1e-9):
+            ucr_bad.append((r.round, want, got))
+    if ucr_bad:
+        t, want, got = ucr_bad[0]
+        rep.problems.append(f"replay/c{c}: UCR from the logged indices differs from metrics in "
+                            f"{len(ucr_bad)} rounds (first: round {t}: rows {want}, log {got})")
+    beyond = sorted({t for (_k, t) in seen if t >= n_rounds})
+    if len(beyond) > 1:
+        rep.problems.append(f"replay/c{c}: rounds {beyond[:10]} logged beyond the last completed "
+                            f"round {n_rounds - 1} (at most the round in flight may be)")
+    return {"transitions": ids_total, "unique_ids": len(ids), "torn_tail_bytes": scan.size - scan.valid_end}
+
+
+def verify(run_dir: str | os.PathLike) -> Report:
+    """Check every invariant of the run dir (see the module docstring)."""
+    from fedhub import config as config_mod
+
+    d = Path(run_dir)
+    rep = Report(str(d))
+    cfg_path = d / rundir.CONFIG
+    if not cfg_path.exists():
+        rep.problems.append(f"{cfg_path}: missing (not a run dir?)")
+        return rep
+    try:
+        cfg = config_mod.load(str(cfg_path))
+    except Exception as exc:
+        rep.problems.append(f"{cfg_path}: {exc}")
+        return rep
+    n_clusters, budget = int(cfg.topology.clusters), int(cfg.protocol.budget)
+    rows = rundir.read_jsonl(d / rundir.METRICS)
+    n, ucr_rows = _check_rows(rep, rows, n_clusters, budget)
+    rep.facts.update(rounds=n, rounds_total=int(cfg.run.rounds), clusters=n_clusters, budget=budget)
+    summ = rundir.read_summary(d)
+    if summ is not None and not summ.get("stopped") and n != int(cfg.run.rounds):
+        rep.problems.append(f"summary says finished, but {n} of {cfg.run.rounds} rounds have rows")
+    logs = {}
+    for c in range(n_clusters):
+        logs[c] = _check_log(rep, c, d / rundir.REPLAY / f"c{c}", n, budget, ucr_rows)
+    rep.facts["transitions"] = sum(x.get("transitions", 0) for x in logs.values())
+    rep.facts["transitions_unique"] = sum(x.get("unique_ids", 0) for x in logs.values())
+    rep.facts["transitions_duplicated"] = rep.facts["transitions"] - rep.facts["transitions_unique"]
+    rep.facts["transitions_lost"] = max(0, n * n_clusters * budget - rep.facts["transitions_unique"])
+    ck = []
+    for cdir in rundir.list_checkpoints(d):
+        for p in rundir.check_manifest(cdir):
+            rep.problems.append(f"{cdir.relative_to(d)}: {p}")
+        ck.append(cdir.name)
+    rep.facts["checkpoints"] = ck
+    events = rundir.read_jsonl(d / rundir.EVENTS)
+    kinds = collections.Counter(e.get("kind") for e in events)
+    rep.facts["faults_injected"] = kinds.get("fault_injected", 0)
+    rep.facts["actor_deaths"] = kinds.get("actor_died", 0)
+    rep.facts["actor_restarts"] = kinds.get("actor_restarted", 0)
+    return rep
