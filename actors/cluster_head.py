@@ -21,6 +21,7 @@ import numpy as np
 from fedhub.actors.calls import gather
 from fedhub.actors.learner import UPDATE_COLUMNS
 from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates
+from fedhub.config import Config, section_of
 
 _TAG_SAMPLE = 0x5A
 _TAG_DIAG = 0xD1
@@ -42,28 +43,28 @@ def split(n: int, parts: int) -> list[int]:
 class ClusterHead:
     """The cluster-head role of cluster `cluster` (state: replay buffer and energy ledger)."""
 
-    def __init__(self, cluster: int, cfg: dict, spec: dict, run_dir: str | None = None):
+    def __init__(self, cluster: int, cfg: Config | dict, spec: dict, run_dir: str | None = None):
         from fedhub import energy
         from fedhub.rl import replay
 
         self.cluster = int(cluster)
-        self.cfg = cfg
+        self.cfg = cfg = section_of(Config, cfg)
         self.spec = spec
         self.run_dir = run_dir
-        p, r = cfg["protocol"], cfg["replay"]
-        self.seed = int(cfg["run"]["seed"])
-        self.K, self.b, self.budget = int(p["K"]), int(p["b"]), int(p["budget"])
+        p, r = cfg.protocol, cfg.replay
+        self.seed = cfg.run.seed
+        self.K, self.b, self.budget = p.K, p.b, p.budget
         meta = {k: np.dtype(v) for k, v in spec["meta"].items()}
         episode = {k: np.dtype(v) for k, v in spec["episode"].items()}
         self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode)
-        self.buffer = replay.make_replay(r["kind"], int(r["capacity"]), self.schema,
-                                         alpha=r["alpha"], beta=r["beta0"], eps=r["eps"])
-        self.ledger = energy.EnergyLedger(1 + self.cluster, int(cfg["topology"]["uavs_per_cluster"]))
+        self.buffer = replay.make_replay(r.kind, r.capacity, self.schema,
+                                         alpha=r.alpha, beta=r.beta0, eps=r.eps)
+        self.ledger = energy.EnergyLedger(1 + self.cluster, cfg.topology.uavs_per_cluster)
         self.energy_model = EnergyModel(cfg)
         self.explorers: list = []
         self.learners: list = []
         self.log_dir = None
-        if run_dir is not None and r.get("log_experience", True):
+        if run_dir is not None and r.log_experience:
             self.log_dir = Path(run_dir) / "replay" / f"c{self.cluster}"
             self.log_dir.mkdir(parents=True, exist_ok=True)
         self.retries: list[dict] = []
@@ -78,13 +79,13 @@ class ClusterHead:
     # ---- one round ---------------------------------------------------------------------------
 
     def _timeout(self) -> float:
-        return float(self.cfg["runtime"]["call_timeout_s"])
+        return self.cfg.runtime.call_timeout_s
 
     def _gather(self, calls, role: str, round_: int):
         def note(i, exc):
             self.retries.append({"round": round_, "cluster": self.cluster, "role": role, "index": i,
                                  "error": type(exc).__name__})
-        return gather(calls, self._timeout(), int(self.cfg["runtime"]["retry_attempts"]), note)
+        return gather(calls, self._timeout(), self.cfg.runtime.retry_attempts, note)
 
     def _collect(self, plan: dict, theta: dict, eps: float) -> tuple[dict, dict, list[dict]]:
         """Exactly B transitions from the explorers, with the UAV id of each row."""
@@ -139,7 +140,7 @@ class ClusterHead:
             uavs, inv = np.unique(table["uav"], return_inverse=True)
             self.ledger.add(t, self.cluster, uavs, "fly", np.bincount(inv, weights=table["energy_fly"]))
 
-        learned = len(self.buffer) >= max(1, int(self.cfg["protocol"]["learn_starts"]))
+        learned = len(self.buffer) >= max(1, self.cfg.protocol.learn_starts)
         model = ucr = td_loss = indices = None
         if learned:
             learners = list(plan["active_learners"])
@@ -168,7 +169,7 @@ class ClusterHead:
                                              int(plan["cluster_head"]), theta)
         if self.log_dir is not None:
             self._log(t, plan, table, slots, indices)
-        n_uavs = int(self.cfg["topology"]["uavs_per_cluster"])
+        n_uavs = self.cfg.topology.uavs_per_cluster
         uav_energy = (self.ledger.array()[t, self.cluster].sum(-1) if t < self.ledger.shape[0]
                       else np.zeros(n_uavs))
         return ClusterRound(
@@ -200,16 +201,16 @@ class ClusterHead:
         n = len(self.buffer)
         if n == 0:
             return Diagnosis(self.cluster, int(round_), stage, None, None, 0, 0.0).to_wire()
-        p = self.cfg["protocol"]
-        draws = metrics.n_pool_draws(self.b, int(p["diag_samples"]))
+        p = self.cfg.protocol
+        draws = metrics.n_pool_draws(self.b, p.diag_samples)
         rng = np.random.default_rng([self.seed, self.cluster, int(round_), _TAG_DIAG])
         s = self.buffer.sample(self.b, rng, k=draws)
         data = {c: s.data[c] for c in UPDATE_COLUMNS}
         [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner",
                             int(round_))
-        subset, td_sub = metrics.high_td_subset(s.indices, td, p=float(p["high_td_p"]), return_td=True)
+        subset, td_sub = metrics.high_td_subset(s.indices, td, p=p.high_td_p, return_td=True)
         cols = self.buffer.gather(np.arange(n))
-        kappa_all = np.asarray(envs.key_indicator(self.cfg["env"]["name"], cols, stage), bool)
+        kappa_all = np.asarray(envs.key_indicator(self.cfg.env.name, cols, stage), bool)
         kappa_sub = kappa_all[np.asarray(subset, np.int64)]
         return Diagnosis(self.cluster, int(round_), stage, float(metrics.ker(kappa_sub, kappa_all)),
                          float(metrics.ktc(kappa_sub, td_sub)), int(len(subset)),
@@ -235,14 +236,14 @@ class ClusterHead:
 class EnergyModel:
     """The learning-side energy terms of one cluster round (E_train, E_comm, E_agg), post hoc."""
 
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: Config):
         from fedhub import energy
 
-        e, p = cfg["energy"], cfg["protocol"]
+        e, p = cfg.energy, cfg.protocol
         self.energy = energy
-        self.profiles = energy.load_profiles(e["profiles"])
-        self.b, self.local_steps = int(p["b"]), int(p["local_steps"])
-        self.d_member, self.d_server = float(e["member_to_ch_m"]), float(e["ch_to_server_m"])
+        self.profiles = energy.load_profiles(e.profiles)
+        self.b, self.local_steps = p.b, p.local_steps
+        self.d_member, self.d_server = e.member_to_ch_m, e.ch_to_server_m
 
     def learning_round(self, ledger, t: int, cluster: int, learners: list[int], ch: int,
                        theta: dict) -> None:

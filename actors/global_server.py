@@ -17,6 +17,7 @@ import numpy as np
 
 from fedhub.actors.calls import gather
 from fedhub.actors.messages import ClusterRound, Diagnosis, RoundResult
+from fedhub.config import Config, section_of
 
 TERMS = ("fly", "train", "comm", "agg")
 _TAG_EVAL = 0xE7
@@ -27,26 +28,27 @@ _TAG_INIT = 0x17
 class GlobalServer:
     """Holds θ and the target network; drives the cluster heads through one round per call."""
 
-    def __init__(self, cfg: dict, spec: dict):
+    def __init__(self, cfg: Config | dict, spec: dict):
         from fedhub.rl import dqn
         from fedhub.scheduler import Scheduler
 
-        self.cfg, self.spec = cfg, spec
-        run, top, p = cfg["run"], cfg["topology"], cfg["protocol"]
-        self.seed = int(run["seed"])
-        self.rounds = int(run["rounds"])
-        self.scheduler = Scheduler(int(top["clusters"]), int(top["uavs_per_cluster"]),
-                                   int(top["explorer_uavs"]), int(p["budget"]), int(p["K"]), self.seed,
-                                   leach_p=float(p["leach_p"]), energy_aware=bool(p["energy_aware_leach"]))
+        self.cfg = cfg = section_of(Config, cfg)
+        self.spec = spec
+        run, top, p = cfg.run, cfg.topology, cfg.protocol
+        self.seed = run.seed
+        self.rounds = run.rounds
+        self.scheduler = Scheduler(top.clusters, top.uavs_per_cluster, top.explorer_uavs, p.budget,
+                                   p.K, self.seed, leach_p=p.leach_p,
+                                   energy_aware=p.energy_aware_leach)
         seed = int(np.random.default_rng([self.seed, _TAG_INIT]).integers(2**31))
         self.theta = dqn.init_params(int(spec["obs_dim"]), int(spec["n_actions"]),
-                                     tuple(cfg["dqn"]["hidden"]), seed)
+                                     cfg.dqn.hidden, seed)
         self.target = {k: v.copy() for k, v in self.theta.items()}
         self.cluster_heads: list = []
         self.evals: list[tuple[int, float]] = []  # (round, test success rate)
         self.random_baseline: float | None = None
         self.energy_total = dict.fromkeys((*TERMS, "total"), 0.0)
-        self.uav_energy = np.zeros((int(top["clusters"]), int(top["uavs_per_cluster"])))
+        self.uav_energy = np.zeros((top.clusters, top.uavs_per_cluster))
         self.prev_heads: list[int] | None = None
         self.last_diag: dict | None = None
         self.completed = -1  # last completed round
@@ -61,30 +63,29 @@ class GlobalServer:
     def epsilon(self, t: int) -> float:
         from fedhub.rl import policy
 
-        e = self.cfg["explore"]
-        return policy.linear_epsilon(t, e["eps_start"], e["eps_end"], int(e["eps_decay_rounds"]))
+        e = self.cfg.explore
+        return policy.linear_epsilon(t, e.eps_start, e.eps_end, e.eps_decay_rounds)
 
     def beta(self, t: int) -> float:
         from fedhub.rl import replay
 
-        r = self.cfg["replay"]
-        return replay.beta_at(t, self.rounds, r["beta0"], r["beta_final"])
+        r = self.cfg.replay
+        return replay.beta_at(t, self.rounds, r.beta0, r.beta_final)
 
     def stage(self) -> str:
         """κ's stage: discovery until the rolling test success rate (last `stage_window`
         evaluations) reaches `stage_threshold`, refinement from then on."""
         from fedhub import metrics
 
-        p = self.cfg["protocol"]
-        return metrics.detect_stage([sr for _, sr in self.evals], float(p["stage_threshold"]),
-                                    int(p["stage_window"]))
+        p = self.cfg.protocol
+        return metrics.detect_stage([sr for _, sr in self.evals], p.stage_threshold, p.stage_window)
 
     def _evaluate(self, policy_fn, seed: int) -> dict:
         from fedhub import envs
 
-        p = self.cfg["protocol"]
-        return envs.evaluate(self.cfg["env"]["name"], policy_fn, int(p["eval_episodes"]), int(seed),
-                             int(p["eval_uavs"]), **self.cfg["env"]["params"])
+        p, env = self.cfg.protocol, self.cfg.env
+        return envs.evaluate(env.name, policy_fn, p.eval_episodes, int(seed), p.eval_uavs,
+                             **env.params)
 
     def baseline(self) -> float:
         """The random policy's test success rate, measured once by the same evaluator."""
@@ -109,7 +110,7 @@ class GlobalServer:
 
         t0 = time.perf_counter()
         t = int(t)
-        cfg, p = self.cfg, self.cfg["protocol"]
+        cfg, p = self.cfg, self.cfg.protocol
         baseline = self.baseline()
         residual = None
         if self.scheduler.energy_aware:
@@ -120,7 +121,7 @@ class GlobalServer:
         plans = self.scheduler.plan(t, residual_energy=residual)
         eps, beta = self.epsilon(t), self.beta(t)
         theta, target = self.theta, self.target
-        timeout = float(cfg["runtime"]["call_timeout_s"])
+        timeout = cfg.runtime.call_timeout_s
         calls = [(lambda h=h, pl=pl: h.run_round.remote(pl.to_dict(), theta, target, eps, beta))
                  for h, pl in zip(self.cluster_heads, plans, strict=True)]
         results = [ClusterRound.from_wire(r) for r in gather(calls, timeout, 0)]
@@ -141,7 +142,7 @@ class GlobalServer:
         models = [res.model for res in learned]
         if models:  # every cluster weighs the same: each contributed exactly B transitions
             self.theta = fedavg.fedavg(models, names=[f"cluster {res.cluster}" for res in learned])
-        if (t + 1) % int(p["target_sync"]) == 0:
+        if (t + 1) % p.target_sync == 0:
             self.target = {k: v.copy() for k, v in self.theta.items()}
         now = time.time()
         cluster_rows = []
@@ -151,7 +152,7 @@ class GlobalServer:
                 self.energy_total[k] += float(e.get(k, 0.0))
             cluster_rows.append({
                 "kind": "cluster", "round": t, "cluster": res.cluster,
-                "cluster_head": res.cluster_head, "K": int(p["K"]), "b": int(p["b"]),
+                "cluster_head": res.cluster_head, "K": p.K, "b": p.b,
                 "budget": res.budget, "budget_used": res.budget_used,
                 "buffer_size": res.buffer_size, "ucr": res.ucr, "td_loss": res.td_loss,
                 "energy": {k: float(e.get(k, 0.0)) for k in (*TERMS, "total")}, "t": now,
@@ -160,12 +161,12 @@ class GlobalServer:
         self.completed = t
         last = t == self.rounds - 1
         success = None
-        if (t + 1) % int(p["eval_every"]) == 0 or last:
+        if (t + 1) % p.eval_every == 0 or last:
             success = float(self.evaluate(t)["success_rate"])
             self.evals.append((t, success))
         diags = []
         ker = ktc = None
-        d = int(p["diag_every"])
+        d = p.diag_every
         if d > 0 and ((t + 1) % d == 0 or last) and models:
             stage = self.stage()
             theta, target = self.theta, self.target

@@ -11,29 +11,27 @@ from __future__ import annotations
 import numpy as np
 
 from fedhub.actors.messages import LocalUpdates
+from fedhub.rl.dqn_config import DQNConfig
 
 #: The columns an update needs; the cluster head sends only these.
 UPDATE_COLUMNS = ("obs", "action", "reward", "next_obs", "done")
 
 
-def dqn_config(dqn: dict, local_steps: int, torch_threads: int):
-    """`fedhub.rl.dqn.DQNConfig` from the config's `dqn` section (plain dict)."""
-    from fedhub.rl import dqn as dqn_mod
-
-    return dqn_mod.DQNConfig(
-        hidden=tuple(dqn["hidden"]), lr=dqn["lr"], gamma=dqn["gamma"], optimizer=dqn["optimizer"],
-        local_steps=int(local_steps), huber_delta=dqn["huber_delta"],
-        grad_clip=(dqn["grad_clip"] or None), double_dqn=dqn["double_dqn"], backend=dqn["backend"],
-        torch_threads=int(torch_threads))
-
-
 class Learner:
     """Batched local DQN updates for a share of a cluster's K active learners."""
 
-    def __init__(self, obs_dim: int, n_actions: int, dqn: dict, local_steps: int, torch_threads: int = 1):
+    def __init__(self, obs_dim: int, n_actions: int, dqn: DQNConfig | dict,
+                 local_steps: int | None = None, torch_threads: int | None = None):
+        """`dqn`: the run's `DQNConfig` (or its `model_dump()`, as it crosses the process
+        boundary); `local_steps` / `torch_threads` override its fields when given."""
+        from fedhub.config import section_of
         from fedhub.rl import dqn as dqn_mod
 
-        self.cfg = dqn_config(dqn, local_steps, torch_threads)
+        self.cfg = section_of(DQNConfig, dqn)
+        update = {k: v for k, v in (("local_steps", local_steps), ("torch_threads", torch_threads))
+                  if v is not None}
+        if update:
+            self.cfg = DQNConfig.model_validate({**self.cfg.model_dump(), **update})
         self.learner = dqn_mod.BatchedLearner(int(obs_dim), int(n_actions), self.cfg)
         self.calls = 0
 

@@ -53,19 +53,26 @@ def learner_name(c: int, i: int) -> str:
     return f"learner-c{c}-{i}"
 
 
-def build(system, cfg: dict, run_dir: str | None, timeout: float = 120.0) -> Topology:
-    """Spawn the whole topology of `cfg` (a `config.to_dict` mapping) on `system` and connect it."""
+def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
+    """Spawn the whole topology of `cfg` (a `fedhub.config.Config`, or its `model_dump()`) on
+    `system` and connect it. Sections cross to the actors as `model_dump()` plain data and each
+    constructor rebuilds its model (`config.section_of`): the codec carries no pickle."""
+    from fedhub import config
     from fedhub import runtime as rt
 
-    top, rtc = cfg["topology"], cfg["runtime"]
-    restart = rt.Restart(max_restarts=int(rtc["max_restarts"]))
-    n_clusters = int(top["clusters"])
-    n_exp = int(top["explorer_procs"])
-    per_proc = int(top["explorer_uavs"]) // n_exp
-    n_envs = int(top["envs_per_explorer"])
+    cfg = config.section_of(config.Config, cfg)
+    top, rtc = cfg.topology, cfg.runtime
+    # The runtime's Restart still counts a lifetime cap: until it takes intensity and period,
+    # restart_intensity maps onto max_restarts (restart_period_s is not enforced yet).
+    restart = rt.Restart(max_restarts=rtc.restart_intensity)
+    n_clusters = top.clusters
+    n_exp = top.explorer_procs
+    per_proc = top.explorer_uavs // n_exp
+    n_envs = top.envs_per_explorer
     uavs_per_env = per_proc // n_envs
-    seed = int(cfg["run"]["seed"])
-    env_name, env_params = cfg["env"]["name"], dict(cfg["env"]["params"])
+    seed = cfg.run.seed
+    env_name, env_params = cfg.env.name, dict(cfg.env.params)
+    wire = config.to_dict(cfg)
 
     explorers: list[list] = []
     for c in range(n_clusters):
@@ -82,17 +89,16 @@ def build(system, cfg: dict, run_dir: str | None, timeout: float = 120.0) -> Top
     for c in range(n_clusters):
         learners.append([
             system.spawn(Learner, name=learner_name(c, i),
-                         args=(spec["obs_dim"], spec["n_actions"], cfg["dqn"],
-                               int(cfg["protocol"]["local_steps"]), int(rtc["torch_threads"])),
+                         args=(spec["obs_dim"], spec["n_actions"], wire["dqn"]),
                          restart=restart, labels={"role": "learner", "cluster": str(c)})
-            for i in range(int(top["learner_procs"]))])
+            for i in range(top.learner_procs)])
     # The cluster heads and the server hold the run's state (replay, θ): a restart would lose it,
     # so they are not restarted; the driver resumes from the last checkpoint instead.
     no_restart = rt.Restart(max_restarts=0)
-    heads = [system.spawn(ClusterHead, name=f"cluster-head-c{c}", args=(c, cfg, spec, run_dir),
+    heads = [system.spawn(ClusterHead, name=f"cluster-head-c{c}", args=(c, wire, spec, run_dir),
                           restart=no_restart, labels={"role": "cluster_head", "cluster": str(c)})
              for c in range(n_clusters)]
-    server = system.spawn(GlobalServer, name="global-server", args=(cfg, spec), restart=no_restart,
+    server = system.spawn(GlobalServer, name="global-server", args=(wire, spec), restart=no_restart,
                           labels={"role": "global_server", "cluster": ""})
     rt.get([h.connect.remote(explorers[c], learners[c]) for c, h in enumerate(heads)], timeout=timeout)
     rt.get(server.connect.remote(heads), timeout=timeout)

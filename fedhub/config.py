@@ -1,9 +1,18 @@
-"""One typed schema for a fedhub run: dataclasses with defaults and a one-line doc per field.
+"""One typed schema for a fedhub run: pydantic models, a one-line doc under every field.
 
-`load(path, overrides)` reads YAML over the defaults and `--set a.b=c` overrides over the YAML
-(values parsed as YAML scalars). Everything is checked here, before any process starts: unknown
-keys (with the allowed keys listed), wrong types, out-of-range values (with the range) and
-cross-field rules (K ≤ cluster size, ...). Every error is a `ConfigError` naming the key path.
+`load(path_or_name, overrides)` reads YAML over the defaults and `--set a.b=c` overrides over
+the YAML (values parsed as YAML scalars); a built-in name (`pd_chem`, `sd_fire`, `smoke`, ...:
+`builtin_configs()`) stands for the config shipped in the package (`resolve`). Everything is
+checked here, once, before any process or run dir exists: unknown keys (with the allowed keys
+listed), wrong types and out-of-range values (with what is allowed), the cross-field rules (the
+model validators below; each rule's docstring is what docs/config.md prints), the env's
+parameters, the energy profiles and a memory estimate of the run. Every error is a
+`ConfigError` naming the key path and the bad value.
+
+The defaults are the tuned values of configs/pd_chem.yaml: an empty config is a run that learns.
+Actors receive their sections as these models; across a process boundary a section travels as
+`section.model_dump()` and is rebuilt with `section_of(Model, data)` (the runtime's codec carries
+plain data only).
 
 Paper symbols: B = `protocol.budget` (new transitions per cluster per round, independent of K),
 K = `protocol.K` (active learners per cluster per round), b = `protocol.b` (minibatch size).
@@ -11,18 +20,39 @@ K = `protocol.K` (active learners per cluster per round), b = `protocol.b` (mini
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 import math
-import types
 import typing
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeVar
 
+import annotated_types as at
 import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    model_validator,
+)
+from pydantic.fields import FieldInfo
 
-__all__ = ["Config", "ConfigError", "load", "loads", "dump", "to_dict", "from_dict", "parse_override",
-           "iter_fields"]
+from fedhub.rl.dqn_config import DQNConfig, Real
+
+__all__ = ["Config", "ConfigError", "DQNConfig", "DQN_DERIVED", "allowed_text", "apply_overrides",
+           "builtin_configs", "cross_field_rules", "dump", "estimate_memory", "from_dict",
+           "iter_fields", "json_schema", "load", "loads", "parse_override", "resolve",
+           "section_of", "to_dict"]
+
+#: The largest config file we read; a config is a few kB of YAML.
+MAX_FILE_BYTES = 1 << 20
+#: A run whose estimated memory exceeds this fraction of the machine's RAM is refused.
+MEMORY_FRACTION = 0.5
+#: Seeds feed numpy's legacy and torch's seeding too: keep them in 32 bits.
+MAX_SEED = 2**32 - 1
 
 
 class ConfigError(ValueError):
@@ -33,369 +63,596 @@ class ConfigError(ValueError):
         super().__init__(f"{path}: {message}" if path else message)
 
 
-def F(default: Any = dataclasses.MISSING, doc: str = "", *, factory: Any = None, ge: float | None = None,
-      gt: float | None = None, le: float | None = None, lt: float | None = None,
-      choices: tuple | None = None) -> Any:
-    """A schema field: default, one-line doc and the allowed range or choices."""
-    meta = {"doc": doc, "ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices}
-    if factory is not None:
-        return field(default_factory=factory, metadata=meta)
-    return field(default=default, metadata=meta)
+class RuleError(ValueError):
+    """Raised by a cross-field rule: `path` is relative to the model the rule is defined on."""
+
+    def __init__(self, path: str, message: str):
+        self.path = path
+        self.message = message
+        super().__init__(message)
+
+
+Num = Real  # one float rule for the config and the learning core
+
+
+class Section(BaseModel):
+    """A config section: unknown keys rejected, strict types, one docstring per field."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, use_attribute_docstrings=True,
+                              allow_inf_nan=False, validate_assignment=False)
 
 
 # ---------------------------------------------------------------------------------------------
-# The schema. Field order is the order of `dump` and of docs/config.md.
+# The schema. Field order is the order of `dump`, `fedhub init` and docs/config.md.
 # ---------------------------------------------------------------------------------------------
 
 
-@dataclass
-class RunConfig:
+class RunConfig(Section):
     """What this run is called, its seed and length."""
 
-    name: str = F("", "run name; the run dir is runs/<name> (empty: the config file's stem)")
-    seed: int = F(0, "master seed: scheduler, envs, network init and replay sampling derive from it", ge=0)
-    rounds: int = F(100, "communication rounds to train", ge=1)
-    checkpoint_every: int = F(10, "write a checkpoint every this many rounds (and at the end)", ge=1)
-    runs_root: str = F("runs", "parent directory of run dirs when --run-dir is not given")
+    name: str = ""
+    """run name; the run dir is runs/<name> (empty: the config file's stem)"""
+    seed: int = Field(0, ge=0, le=MAX_SEED)
+    """master seed: scheduler, envs, network init and replay sampling derive from it"""
+    rounds: int = Field(300, ge=1, le=10_000_000)
+    """communication rounds to train"""
+    checkpoint_every: int = Field(25, ge=1)
+    """write a checkpoint every this many rounds (and at the end)"""
+    runs_root: str = "runs"
+    """parent directory of run dirs when --run-dir is not given"""
 
 
-@dataclass
-class EnvConfig:
+class EnvConfig(Section):
     """Which world the UAVs fly in."""
 
-    name: str = F("pd_chem", "environment", choices=("pd_chem", "sd_fire"))
-    params: dict = F(doc="overrides of the env's parameters (fields of fedhub.envs.params_class(name))",
-                     factory=dict)
+    name: Literal["pd_chem", "sd_fire"] = "pd_chem"
+    """environment"""
+    params: dict[str, Any] = Field(default_factory=dict)
+    """overrides of the env's parameters (fields of fedhub.envs.params_class(name), docs/envs.md)"""
+
+    @model_validator(mode="after")
+    def _params_are_the_envs(self, info: ValidationInfo) -> EnvConfig:
+        """`env.params` keys and values are checked by the env's own parameter model
+        (`fedhub.envs.params_class(env.name)`, docs/envs.md)."""
+        if not _check_env(info):
+            return self
+        from fedhub import envs
+
+        try:
+            envs.make_params(self.name, **self.params)
+        except envs.ParamsError as exc:
+            raise RuleError(f"params.{exc.key}" if exc.key else "params", exc.reason) from None
+        return self
 
 
-@dataclass
-class TopologyConfig:
+class TopologyConfig(Section):
     """How many clusters, UAVs and processes."""
 
-    clusters: int = F(4, "number of clusters (federated learning entities); they never share experience",
-                      ge=1, le=64)
-    uavs_per_cluster: int = F(64, "UAVs per cluster (|C_c|); K active learners are drawn from them",
-                              ge=1, le=4096)
-    explorer_uavs: int = F(8, "UAVs per cluster that fly and collect experience each round", ge=1)
-    explorer_procs: int = F(1, "Explorer processes per cluster; the explorer UAVs are split among them",
-                            ge=1, le=64)
-    learner_procs: int = F(1, "Learner processes per cluster; each serves many logical learners (UAVs)",
-                           ge=1, le=64)
-    envs_per_explorer: int = F(2, "env instances per Explorer process (its explorer UAVs are split evenly)",
-                               ge=1, le=1024)
+    clusters: int = Field(4, ge=1, le=64)
+    """number of clusters (federated learning entities); they never share experience"""
+    uavs_per_cluster: int = Field(64, ge=1, le=4096)
+    """UAVs per cluster (|C_c|); K active learners are drawn from them"""
+    explorer_uavs: int = Field(16, ge=1, le=4096)
+    """UAVs per cluster that fly and collect experience each round"""
+    explorer_procs: int = Field(1, ge=1, le=64)
+    """Explorer processes per cluster; the explorer UAVs are split among them"""
+    learner_procs: int = Field(1, ge=1, le=64)
+    """Learner processes per cluster; each serves many logical learners (UAVs)"""
+    envs_per_explorer: int = Field(4, ge=1, le=1024)
+    """env instances per Explorer process (its explorer UAVs are split evenly)"""
+
+    @model_validator(mode="after")
+    def _explorers_fit(self) -> TopologyConfig:
+        """`topology.explorer_uavs` ≤ `topology.uavs_per_cluster`, a multiple of
+        `topology.explorer_procs`, and its share per process a multiple of
+        `topology.envs_per_explorer` (every env instance flies the same number of UAVs)."""
+        if self.explorer_uavs > self.uavs_per_cluster:
+            raise RuleError("explorer_uavs", f"got {self.explorer_uavs}, must be ≤ "
+                            f"topology.uavs_per_cluster = {self.uavs_per_cluster}")
+        if self.explorer_uavs % self.explorer_procs:
+            raise RuleError("explorer_uavs", f"got {self.explorer_uavs}, must be a multiple of "
+                            f"topology.explorer_procs = {self.explorer_procs}")
+        per_proc = self.explorer_uavs // self.explorer_procs
+        if per_proc % self.envs_per_explorer:
+            raise RuleError("envs_per_explorer", f"got {self.envs_per_explorer}, must divide the "
+                            f"explorer UAVs per process = {per_proc}")
+        return self
 
 
-@dataclass
-class ProtocolConfig:
+class ProtocolConfig(Section):
     """The EC-HFRL round: budget, participation, minibatch, evaluation and diagnostics."""
 
-    budget: int = F(512, "B: new transitions per cluster per round, fixed and independent of K", ge=1)
-    K: int = F(16, "K: active learners per cluster per round (drawn uniformly from alive UAVs)", ge=1)
-    b: int = F(64, "b: minibatch size of each active learner", ge=1, le=65536)
-    local_steps: int = F(1, "local gradient steps of each active learner per round", ge=1, le=1000)
-    target_sync: int = F(2, "copy the global model to the target network every this many rounds", ge=1)
-    learn_starts: int = F(512, "a cluster's learners start updating once its buffer holds this many", ge=0)
-    eval_every: int = F(10, "E: evaluate the greedy global policy every E rounds (and at the last)", ge=1)
-    eval_episodes: int = F(8, "evaluation episodes (fresh seeds, greedy policy) per evaluation", ge=1)
-    eval_uavs: int = F(8, "UAVs per evaluation episode", ge=1, le=1024)
-    diag_every: int = F(10, "D: KER/KTC diagnostics every D rounds; 0 disables them", ge=0)
-    diag_samples: int = F(4096, "transitions drawn (R·b, R minibatches) to form the high-TD subset T_p",
-                          ge=64)
-    high_td_p: float = F(0.05, "p: fraction of distinct drawn transitions with largest |δ| kept as T_p",
-                         gt=0.0, le=1.0)
-    stage_threshold: float = F(0.3, "test success rate at which κ switches from discovery to refinement",
-                               ge=0.0, le=1.0)
-    stage_window: int = F(3, "evaluations in the rolling success rate that decides the stage", ge=1)
-    leach_p: float = F(0.1, "LEACH p: desired fraction of cluster heads; rotation period 1/p rounds",
-                       gt=0.0, le=1.0)
-    energy_aware_leach: bool = F(False, "weight the LEACH threshold by residual energy")
+    budget: int = Field(512, ge=1, le=1_000_000)
+    """B: new transitions per cluster per round, fixed and independent of K"""
+    K: int = Field(16, ge=1, le=4096)
+    """K: active learners per cluster per round (drawn uniformly from alive UAVs)"""
+    b: int = Field(64, ge=1, le=65536)
+    """b: minibatch size of each active learner"""
+    local_steps: int = Field(16, ge=1, le=1000)
+    """local gradient steps of each active learner per round (fresh Adam state: 1 step ≈ lr·sign(g))"""
+    target_sync: int = Field(10, ge=1)
+    """copy the global model to the target network every this many rounds"""
+    learn_starts: int = Field(1024, ge=0)
+    """a cluster's learners start updating once its buffer holds this many"""
+    eval_every: int = Field(10, ge=1)
+    """E: evaluate the greedy global policy every E rounds (and at the last)"""
+    eval_episodes: int = Field(64, ge=1, le=100_000)
+    """evaluation episodes (fresh seeds, greedy policy) per evaluation"""
+    eval_uavs: int = Field(8, ge=1, le=1024)
+    """UAVs per evaluation episode"""
+    diag_every: int = Field(25, ge=0)
+    """D: KER/KTC diagnostics every D rounds; 0 disables them"""
+    diag_samples: int = Field(4096, ge=64, le=10_000_000)
+    """transitions drawn (R·b, R minibatches) to form the high-TD subset T_p"""
+    high_td_p: Num = Field(0.05, gt=0.0, le=1.0)
+    """p: fraction of distinct drawn transitions with largest |δ| kept as T_p"""
+    ker_estimator: Literal["pooled", "per_minibatch"] = "pooled"
+    """how KER forms T_p: one pool of R·b draws, or the top-p of each minibatch"""
+    stage_threshold: Num = Field(0.3, ge=0.0, le=1.0)
+    """test success rate at which κ switches from discovery to refinement"""
+    stage_window: int = Field(3, ge=1)
+    """evaluations in the rolling success rate that decides the stage"""
+    leach_p: Num = Field(0.1, gt=0.0, le=1.0)
+    """LEACH p: desired fraction of cluster heads; rotation period 1/p rounds"""
+    energy_aware_leach: bool = False
+    """weight the LEACH threshold by residual energy"""
+
+    @model_validator(mode="after")
+    def _diag_draws_whole_minibatches(self) -> ProtocolConfig:
+        """`protocol.diag_samples` ≥ `protocol.b` (T_p is drawn as whole minibatches)."""
+        if self.diag_samples < self.b:
+            raise RuleError("diag_samples", f"got {self.diag_samples}, must be ≥ protocol.b = "
+                            f"{self.b}")
+        return self
 
 
-@dataclass
-class ReplayConfig:
+class ReplayConfig(Section):
     """The cluster's replay buffer (one per cluster, never shared)."""
 
-    kind: str = F("per", "prioritized (proportional PER) or uniform replay", choices=("per", "uniform"))
-    capacity: int = F(50_000, "transitions kept per cluster (FIFO)", ge=1)
-    alpha: float = F(0.6, "PER α: priority exponent, P(i) ∝ (|δ_i| + eps)^α", ge=0.0, le=1.0)
-    beta0: float = F(0.4, "PER β at round 0 (importance-weight exponent)", ge=0.0, le=1.0)
-    beta_final: float = F(1.0, "PER β at the last round (annealed linearly)", ge=0.0, le=1.0)
-    eps: float = F(1e-6, "PER ε added to |δ| so no priority is zero", gt=0.0)
-    log_experience: bool = F(True, "keep a durable per-round log of every cluster's new transitions "
-                             "and sampled indices in replay/ (~35 KB per cluster and round at B=512, compressed)")
+    kind: Literal["per", "uniform"] = "per"
+    """prioritized (proportional PER) or uniform replay"""
+    capacity: int = Field(50_000, ge=1, le=100_000_000)
+    """transitions kept per cluster (FIFO)"""
+    alpha: Num = Field(0.6, ge=0.0, le=1.0)
+    """PER α: priority exponent, P(i) ∝ (|δ_i| + eps)^α"""
+    beta0: Num = Field(0.4, ge=0.0, le=1.0)
+    """PER β at round 0 (importance-weight exponent)"""
+    beta_final: Num = Field(1.0, ge=0.0, le=1.0)
+    """PER β at the last round (annealed linearly)"""
+    eps: Num = Field(1e-6, gt=0.0)
+    """PER ε added to |δ| so no priority is zero"""
+    insert_priority: Literal["max", "mean", "td"] = "max"
+    """priority of a new transition: the buffer's max, its mean, or its own |δ| under θ_t"""
+    log_experience: bool = True
+    """keep a durable per-round log of every cluster's new transitions and sampled indices in
+    replay/ (~35 KB per cluster and round at B=512, compressed)"""
+    log_fsync: bool = True
+    """fsync each experience-log append before the round counts (durable across power loss)"""
+
+    @model_validator(mode="after")
+    def _beta_anneals_up(self) -> ReplayConfig:
+        """`replay.beta_final` ≥ `replay.beta0` (β is annealed upwards)."""
+        if self.beta_final < self.beta0:
+            raise RuleError("beta_final", f"got {self.beta_final}, must be ≥ replay.beta0 = "
+                            f"{self.beta0}")
+        return self
 
 
-@dataclass
-class DQNConfig:
-    """The Q-network and its local update (double DQN, Huber loss weighted by IS weights)."""
-
-    hidden: list = F(doc="hidden layer widths of the MLP Q-network", factory=lambda: [128, 128])
-    lr: float = F(1e-3, "learning rate of each local update", gt=0.0, le=1.0)
-    gamma: float = F(0.99, "discount factor", ge=0.0, le=1.0)
-    optimizer: str = F("adam", "local optimizer (fresh state each round)", choices=("adam", "sgd"))
-    grad_clip: float = F(10.0, "clip each learner's gradient norm to this; 0 disables", ge=0.0)
-    huber_delta: float = F(1.0, "Huber loss δ", gt=0.0)
-    double_dqn: bool = F(True, "double DQN target: online network picks the action, target values it")
-    backend: str = F("bmm", "batched K-learner computation", choices=("bmm", "vmap"))
-
-
-@dataclass
-class ExploreConfig:
+class ExploreConfig(Section):
     """ε-greedy schedule of the explorers (linear in rounds)."""
 
-    eps_start: float = F(1.0, "ε at round 0", ge=0.0, le=1.0)
-    eps_end: float = F(0.05, "ε after eps_decay_rounds", ge=0.0, le=1.0)
-    eps_decay_rounds: int = F(50, "rounds over which ε falls linearly from eps_start to eps_end", ge=1)
+    eps_start: Num = Field(1.0, ge=0.0, le=1.0)
+    """ε at round 0"""
+    eps_end: Num = Field(0.2, ge=0.0, le=1.0)
+    """ε after eps_decay_rounds (0.2 keeps producing the off-line data refinement learns from)"""
+    eps_decay_rounds: int = Field(100, ge=1)
+    """rounds over which ε falls linearly from eps_start to eps_end"""
+
+    @model_validator(mode="after")
+    def _eps_decays(self) -> ExploreConfig:
+        """`explore.eps_end` ≤ `explore.eps_start` (ε decays)."""
+        if self.eps_end > self.eps_start:
+            raise RuleError("eps_end", f"got {self.eps_end}, must be ≤ explore.eps_start = "
+                            f"{self.eps_start}")
+        return self
 
 
-@dataclass
-class EnergyConfig:
+class EnergyConfig(Section):
     """Post-hoc energy accounting (never enters the reward)."""
 
-    profiles: str = F("default", "compute+radio profiles: packaged names joined by '+' "
-                      "(e.g. orin_nano_7w+wifi_2g4_shannon), 'default', or a YAML file path")
-    member_to_ch_m: float = F(100.0, "distance from a member UAV to its cluster head, m", gt=0.0)
-    ch_to_server_m: float = F(500.0, "distance from a cluster head to the global server, m", gt=0.0)
+    profiles: str = "default"
+    """compute+radio profiles: packaged names joined by '+' (e.g. orin_nano_7w+wifi_2g4_shannon),
+    'default', or a YAML file path"""
+    member_to_ch_m: Num = Field(100.0, gt=0.0)
+    """distance from a member UAV to its cluster head, m"""
+    ch_to_server_m: Num = Field(500.0, gt=0.0)
+    """distance from a cluster head to the global server, m"""
+
+    @model_validator(mode="after")
+    def _profiles_exist(self, info: ValidationInfo) -> EnergyConfig:
+        """`energy.profiles` names packaged profiles or a YAML file of valid profiles."""
+        if not _check_env(info):
+            return self
+        from fedhub import energy
+
+        try:
+            energy.load_profiles(self.profiles)
+        except (ValueError, OSError) as exc:
+            raise RuleError("profiles", f"got {self.profiles!r}: {exc}") from None
+        return self
 
 
-@dataclass
-class RuntimeConfig:
+class RuntimeConfig(Section):
     """How the actors run."""
 
-    mode: str = F("process", "process: one OS process per actor; local: all in this process",
-                  choices=("process", "local"))
-    heartbeat_interval_s: float = F(0.5, "actor heartbeat interval, s", gt=0.0, le=60.0)
-    liveness: int = F(6, "missed heartbeats before an actor is declared dead", ge=1, le=1000)
-    max_restarts: int = F(3, "restarts per actor before it is given up", ge=0, le=1000)
-    torch_threads: int = F(1, "torch intra-op threads per actor (1 avoids oversubscribing cores)",
-                           ge=1, le=64)
-    start_method: str = F("forkserver", "how actor processes start (forkserver preloads torch)",
-                          choices=("forkserver", "spawn"))
-    call_timeout_s: float = F(120.0, "timeout of one actor call, s", gt=0.0)
-    retry_attempts: int = F(3, "re-sends of a call whose actor died (after its restart)", ge=0, le=100)
+    mode: Literal["process", "local"] = "process"
+    """process: one OS process per actor; local: all in this process"""
+    heartbeat_interval_s: Num = Field(0.5, gt=0.0, le=60.0)
+    """actor heartbeat interval, s"""
+    liveness: int = Field(6, ge=1, le=1000)
+    """missed heartbeats before an actor is declared dead"""
+    restart_intensity: int = Field(20, ge=0, le=100_000)
+    """restarts allowed per actor within restart_period_s (OTP-style intensity; 0: never restart)"""
+    restart_period_s: Num = Field(10.0, gt=0.0)
+    """the sliding window of restart_intensity, s"""
+    torch_threads: int = Field(1, ge=1, le=64)
+    """torch intra-op threads per actor (1 avoids oversubscribing cores)"""
+    start_method: Literal["forkserver", "spawn"] = "forkserver"
+    """how actor processes start (forkserver preloads torch)"""
+    call_timeout_s: Num = Field(120.0, gt=0.0)
+    """timeout of one actor call, s"""
+    retry_attempts: int = Field(3, ge=0, le=100)
+    """re-sends of a call whose actor died (after its restart)"""
+    transport: Literal["ipc", "tcp"] = "ipc"
+    """how actors talk: ipc sockets in the run dir, or tcp on runtime.host"""
+    host: str = "127.0.0.1"
+    """address the actors bind with transport tcp"""
+    curve_keys: str | None = None
+    """directory of CurveZMQ keys (from `fedhub keys`) to encrypt and authenticate tcp; null: off"""
+
+    @model_validator(mode="after")
+    def _curve_needs_tcp(self) -> RuntimeConfig:
+        """`runtime.curve_keys` is only used with `runtime.transport` tcp."""
+        if self.curve_keys is not None and self.transport != "tcp":
+            raise RuleError("curve_keys", f"got {self.curve_keys!r}, needs runtime.transport = "
+                            f"'tcp' (is {self.transport!r})")
+        return self
 
 
-@dataclass
-class Config:
+class LoggingConfig(Section):
+    """Experiment tracking backends (optional extras), next to the run dir's own files."""
+
+    tensorboard: bool = False
+    """write TensorBoard event files under RUN_DIR/tensorboard/ (pip install fedhub[tensorboard])"""
+    mlflow: bool = False
+    """log the round metrics to MLflow (pip install mlflow)"""
+
+
+#: The DQNConfig fields the run config fills from another section (never set under `dqn:`).
+DQN_DERIVED = {"local_steps": "protocol.local_steps", "target_sync_rounds": "protocol.target_sync",
+               "torch_threads": "runtime.torch_threads"}
+
+
+class Config(Section):
     """A whole fedhub run."""
 
-    run: RunConfig = F(doc="run name, seed, rounds", factory=RunConfig)
-    env: EnvConfig = F(doc="environment and its parameters", factory=EnvConfig)
-    topology: TopologyConfig = F(doc="clusters, UAVs and processes", factory=TopologyConfig)
-    protocol: ProtocolConfig = F(doc="the EC-HFRL round protocol", factory=ProtocolConfig)
-    replay: ReplayConfig = F(doc="replay buffer per cluster", factory=ReplayConfig)
-    dqn: DQNConfig = F(doc="Q-network and local update", factory=DQNConfig)
-    explore: ExploreConfig = F(doc="ε-greedy exploration schedule", factory=ExploreConfig)
-    energy: EnergyConfig = F(doc="energy profiles and distances", factory=EnergyConfig)
-    runtime: RuntimeConfig = F(doc="actor runtime", factory=RuntimeConfig)
+    run: RunConfig = Field(default_factory=RunConfig)
+    """run name, seed, rounds"""
+    env: EnvConfig = Field(default_factory=EnvConfig)
+    """environment and its parameters"""
+    topology: TopologyConfig = Field(default_factory=TopologyConfig)
+    """clusters, UAVs and processes"""
+    protocol: ProtocolConfig = Field(default_factory=ProtocolConfig)
+    """the EC-HFRL round protocol"""
+    replay: ReplayConfig = Field(default_factory=ReplayConfig)
+    """replay buffer per cluster"""
+    dqn: DQNConfig = Field(default_factory=DQNConfig)
+    """Q-network and local update"""
+    explore: ExploreConfig = Field(default_factory=ExploreConfig)
+    """ε-greedy exploration schedule"""
+    energy: EnergyConfig = Field(default_factory=EnergyConfig)
+    """energy profiles and distances"""
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+    """actor runtime"""
+    logging: LoggingConfig = Field(default_factory=LoggingConfig)
+    """experiment tracking"""
+
+    @model_validator(mode="after")
+    def _k_learners_fit(self) -> Config:
+        """`protocol.K` ≤ `topology.uavs_per_cluster` (K distinct UAVs of the cluster) and
+        `topology.learner_procs` ≤ `protocol.K` (each Learner process serves at least one)."""
+        t, p = self.topology, self.protocol
+        if p.K > t.uavs_per_cluster:
+            raise RuleError("protocol.K", f"got {p.K}, must be ≤ topology.uavs_per_cluster = "
+                            f"{t.uavs_per_cluster} (K distinct UAVs of the cluster)")
+        if t.learner_procs > p.K:
+            raise RuleError("topology.learner_procs", f"got {t.learner_procs}, must be ≤ "
+                            f"protocol.K = {p.K} (each learner process serves at least one "
+                            "logical learner)")
+        return self
+
+    @model_validator(mode="after")
+    def _buffer_holds_the_rounds(self) -> Config:
+        """`replay.capacity` ≥ `protocol.budget` (a round's experience fits) and
+        `protocol.learn_starts` ≤ `replay.capacity` (else learning never starts)."""
+        r, p = self.replay, self.protocol
+        if r.capacity < p.budget:
+            raise RuleError("replay.capacity", f"got {r.capacity}, must be ≥ protocol.budget = "
+                            f"{p.budget} (a round's experience must fit)")
+        if p.learn_starts > r.capacity:
+            raise RuleError("protocol.learn_starts", f"got {p.learn_starts}, must be ≤ "
+                            f"replay.capacity = {r.capacity} (the buffer never holds more, so "
+                            "learning would never start)")
+        return self
+
+    @model_validator(mode="after")
+    def _dqn_derived_fields(self) -> Config:
+        """`dqn.local_steps`, `dqn.target_sync_rounds` and `dqn.torch_threads` are taken from
+        `protocol.local_steps`, `protocol.target_sync` and `runtime.torch_threads`; set those."""
+        for name, source in DQN_DERIVED.items():
+            section, key = source.split(".")
+            want = getattr(getattr(self, section), key)
+            if name in self.dqn.model_fields_set and getattr(self.dqn, name) != want:
+                raise RuleError(f"dqn.{name}", f"got {getattr(self.dqn, name)!r}; it is set by "
+                                f"{source} (= {want!r}): set that instead")
+            setattr(self.dqn, name, want)
+        return self
+
+    @model_validator(mode="after")
+    def _fits_in_memory(self, info: ValidationInfo) -> Config:
+        """The run's estimated memory (replay, networks, evaluation; `estimate_memory`) stays
+        under half of this machine's RAM."""
+        if not _check_env(info):
+            return self
+        est = estimate_memory(self)
+        ram = _machine_ram()
+        if ram and est["total"] > MEMORY_FRACTION * ram:
+            biggest = max(("replay.capacity", est["replay_per_cluster"] * self.topology.clusters),
+                          ("dqn.hidden", est["networks"]),
+                          ("protocol.eval_episodes", est["evaluation"]), key=lambda kv: kv[1])[0]
+            raise RuleError(biggest, (
+                f"the run needs about {_gb(est['total'])} (replay {_gb(est['replay_per_cluster'])}"
+                f" per cluster, Q-network {est['n_params']:,} parameters, networks "
+                f"{_gb(est['networks'])}, evaluation {_gb(est['evaluation'])}), more than "
+                f"{MEMORY_FRACTION:.0%} of this machine's {_gb(ram)} RAM; lower {biggest}"))
+        return self
+
+
+S = TypeVar("S", bound=BaseModel)
+
+
+def section_of(model: type[S], value: S | dict) -> S:
+    """A typed section from what crossed a process boundary (`model_dump()` output) or the model
+    itself: the one place actors turn plain config data back into a model."""
+    if isinstance(value, model):
+        return value
+    return model.model_validate(value, context={"check_env": False})
 
 
 # ---------------------------------------------------------------------------------------------
-# Introspection helpers
+# Memory estimate
 # ---------------------------------------------------------------------------------------------
 
 
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
+def _machine_ram() -> int:
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().total)
+    except Exception:  # noqa: BLE001 - no estimate is better than a refused run
+        return 0
 
 
-def iter_fields(cls: type = Config, prefix: str = ""):
-    """Yield (path, type, default, metadata) of every leaf field, in schema order."""
-    hints = _hints(cls)
-    for f in dataclasses.fields(cls):
-        path = f"{prefix}{f.name}"
-        tp = hints[f.name]
-        if dataclasses.is_dataclass(tp):
-            yield from iter_fields(tp, path + ".")
+def _gb(n: float) -> str:
+    return f"{n / 2**30:.2f} GB" if n >= 2**27 else f"{n / 2**20:.1f} MB"
+
+
+def estimate_memory(cfg: Config, obs_dim: int | None = None, n_actions: int | None = None) -> dict:
+    """Bytes the run's size-dependent state needs (an estimate; the interpreter, torch and the
+    env code are not counted): replay per cluster, networks over all actors, evaluation."""
+    if obs_dim is None or n_actions is None:
+        from fedhub import envs
+
+        vec = envs.make_vec(cfg.env.name, 1, 1, 0, **cfg.env.params)
+        obs_dim, n_actions = int(vec.obs_dim), int(vec.n_actions)
+    t, p = cfg.topology, cfg.protocol
+    # A stored transition: obs and next_obs (float32), action, reward, done, ~12 metadata and
+    # episode columns (≤ 8 bytes each); PER adds its sum and min trees (2 x 8 bytes per leaf, x2).
+    row = 8 * obs_dim + 8 + 4 + 1 + 12 * 8 + (32 if cfg.replay.kind == "per" else 0)
+    # x2: a checkpoint copies the buffer's arrays while it is written.
+    replay = 2 * cfg.replay.capacity * row
+    sizes = [obs_dim, *cfg.dqn.hidden, n_actions]
+    n_params = sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:], strict=False))
+    pb = 4 * n_params
+    k_per_learner = math.ceil(p.K / t.learner_procs)
+    widest = max(sizes)
+    learner = (6 * k_per_learner * pb                       # θ, grads, Adam m, v, stacked out, target
+               + 4 * k_per_learner * p.b * widest * (len(sizes) + 2))   # activations
+    head = (3 + p.K) * pb + p.K * p.b * row + p.diag_samples * row
+    server = (2 + t.clusters) * pb
+    networks = t.clusters * (head + t.learner_procs * learner) + server
+    # An evaluation steps eval_episodes x eval_uavs UAVs at once (~64 float64 of state each).
+    evaluation = p.eval_episodes * p.eval_uavs * (obs_dim + 64) * 8 * 2
+    total = t.clusters * replay + networks + evaluation
+    return {"total": int(total), "replay_per_cluster": int(replay), "networks": int(networks),
+            "evaluation": int(evaluation), "n_params": int(n_params)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Introspection: fields, what they allow, the rules (docs, errors, `fedhub init`)
+# ---------------------------------------------------------------------------------------------
+
+
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+def _file_fields(cls: type[BaseModel]) -> Iterator[tuple[str, FieldInfo]]:
+    for name, info in cls.model_fields.items():
+        if cls is DQNConfig and name in DQN_DERIVED:
             continue
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        yield path, tp, default, dict(f.metadata)
+        yield name, info
+
+
+def iter_fields(cls: type[BaseModel] = Config, prefix: str = ""):
+    """Yield (path, annotation, default, FieldInfo) of every leaf a config file may set, in order."""
+    for name, info in _file_fields(cls):
+        path = f"{prefix}{name}"
+        if _is_model(info.annotation):
+            yield from iter_fields(info.annotation, path + ".")
+            continue
+        yield path, info.annotation, info.get_default(call_default_factory=True), info
+
+
+def _field_at(parts: list[str]) -> FieldInfo | None:
+    cls: Any = Config
+    info = None
+    for part in parts:
+        if not _is_model(cls) or part not in cls.model_fields:
+            return None
+        info = cls.model_fields[part]
+        cls = info.annotation
+    return info
 
 
 def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        names = [_type_name(t) for t in typing.get_args(tp) if t is not type(None)]
+        return " or ".join(names) + " or null"
     return {int: "integer", float: "number", str: "string", bool: "boolean", list: "list",
-            dict: "mapping"}.get(tp, getattr(tp, "__name__", str(tp)))
+            dict: "mapping"}.get(tp, "mapping" if origin is dict else getattr(tp, "__name__", str(tp)))
 
 
-def _range_text(meta: dict) -> str:
-    lo = f"{meta['ge']} ≤ " if meta.get("ge") is not None else (
-        f"{meta['gt']} < " if meta.get("gt") is not None else "")
-    hi = f" ≤ {meta['le']}" if meta.get("le") is not None else (
-        f" < {meta['lt']}" if meta.get("lt") is not None else "")
+def _range_text(info: FieldInfo) -> str:
+    lo = hi = ""
+    for m in info.metadata:
+        if isinstance(m, at.Ge):
+            lo = f"{m.ge} ≤ "
+        elif isinstance(m, at.Gt):
+            lo = f"{m.gt} < "
+        elif isinstance(m, at.Le):
+            hi = f" ≤ {m.le}"
+        elif isinstance(m, at.Lt):
+            hi = f" < {m.lt}"
     return f"{lo}x{hi}" if (lo or hi) else ""
 
 
-def allowed_text(tp: Any, meta: dict) -> str:
-    """Human text for what a field allows (used in errors and docs)."""
-    if meta.get("choices"):
-        return "one of " + ", ".join(repr(c) for c in meta["choices"])
-    r = _range_text(meta)
-    return f"{_type_name(tp)} {r}".strip()
-
-
-# ---------------------------------------------------------------------------------------------
-# Building a Config from plain data
-# ---------------------------------------------------------------------------------------------
-
-
-def _check_leaf(path: str, tp: Any, value: Any, meta: dict) -> Any:
-    def bad(what: str) -> ConfigError:
-        return ConfigError(path, f"got {value!r}, {what}")
-
-    if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
-        tp = next(t for t in typing.get_args(tp) if t is not type(None))
+def allowed_text(info: FieldInfo) -> str:
+    """Human text for what a field allows (used in errors, docs and `fedhub init`)."""
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    if "allowed" in extra:
+        return str(extra["allowed"])
+    tp = info.annotation
+    if typing.get_origin(tp) is Literal:
+        return "one of " + ", ".join(repr(c) for c in typing.get_args(tp))
     if tp is bool:
-        if not isinstance(value, bool):
-            raise bad("expected true or false")
-    elif tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                value = int(value)
-            else:
-                raise bad(f"expected {allowed_text(tp, meta)}")
-    elif tp is float:
-        if isinstance(value, str):  # PyYAML (YAML 1.1) reads 1e-4 as a string: accept it
-            try:
-                value = float(value)
-            except ValueError:
-                pass
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise bad(f"expected {allowed_text(tp, meta)}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise bad("expected a finite number")
-    elif tp is str:
-        if not isinstance(value, str):
-            raise bad(f"expected {allowed_text(tp, meta)}")
-    elif tp is list:
-        if not isinstance(value, (list, tuple)) or not all(
-                isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value) or not value:
-            raise bad("expected a non-empty list of positive integers, e.g. [128, 128]")
-        value = list(value)
-    elif tp is dict:
-        if value is None:
-            value = {}
-        if not isinstance(value, dict):
-            raise bad("expected a mapping")
-        value = dict(value)
-    if meta.get("choices") and value not in meta["choices"]:
-        raise bad(f"allowed: {allowed_text(tp, meta)}")
-    if tp in (int, float):
-        ok = ((meta.get("ge") is None or value >= meta["ge"])
-              and (meta.get("gt") is None or value > meta["gt"])
-              and (meta.get("le") is None or value <= meta["le"])
-              and (meta.get("lt") is None or value < meta["lt"]))
-        if not ok:
-            raise bad(f"out of range: allowed {_range_text(meta)}")
-    return value
+        return "true or false"
+    return f"{_type_name(tp)} {_range_text(info)}".strip()
 
 
-def _build(cls: type, data: Any, prefix: str) -> Any:
-    where = prefix.rstrip(".") or "config"
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(prefix.rstrip("."), f"got {data!r}, expected a mapping with keys "
-                          + ", ".join(f.name for f in dataclasses.fields(cls)))
-    hints = _hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    for key in data:
-        if key not in names:
-            raise ConfigError(f"{prefix}{key}", f"unknown key in {where}; allowed keys: "
-                              + ", ".join(names))
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        tp = hints[f.name]
-        path = f"{prefix}{f.name}"
-        if dataclasses.is_dataclass(tp):
-            kwargs[f.name] = _build(tp, data.get(f.name), path + ".")
-        elif f.name in data:
-            kwargs[f.name] = _check_leaf(path, tp, data[f.name], dict(f.metadata))
-    return cls(**kwargs)
+def cross_field_rules() -> list[tuple[str, str]]:
+    """(model name, rule text) of every cross-field rule: the model validators' docstrings."""
+    out = []
+    for cls in (Config, *[f.annotation for f in Config.model_fields.values()]):
+        for dec in cls.__pydantic_decorators__.model_validators.values():
+            doc = " ".join((dec.func.__doc__ or "").split())
+            if doc:
+                out.append((cls.__name__, doc))
+    return out
 
 
-def _check_env_params(cfg: Config) -> None:
-    """Validate env.params against the env's own parameter dataclass (when fedhub.envs exists)."""
-    try:
-        from fedhub import envs
-    except ImportError:  # envs layer not installed: nothing to check against
-        return
-    if not hasattr(envs, "params_class"):  # envs layer not built yet
-        return
-    pcls = envs.params_class(cfg.env.name)
-    allowed = [f.name for f in dataclasses.fields(pcls)]
-    for key in cfg.env.params:
-        if key not in allowed:
-            raise ConfigError(f"env.params.{key}", f"unknown parameter of {cfg.env.name}; allowed: "
-                              + ", ".join(allowed))
-    try:
-        envs.make_params(cfg.env.name, **cfg.env.params)
-    except (TypeError, ValueError) as exc:
-        keys = [k for k in cfg.env.params if k in str(exc)]
-        path = f"env.params.{keys[0]}" if keys else "env.params"
-        raise ConfigError(path, f"got {cfg.env.params.get(keys[0]) if keys else cfg.env.params!r}: "
-                          f"{exc}") from None
+def json_schema() -> dict:
+    """The JSON Schema of a config file (what `fedhub schema` prints; YAML editors read it)."""
+    schema = Config.model_json_schema(mode="validation")
+    dqn = schema.get("$defs", {}).get("DQNConfig", {})
+    for name in DQN_DERIVED:
+        dqn.get("properties", {}).pop(name, None)
+    schema["title"] = "fedhub run config"
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    return schema
 
 
-def _check_energy(cfg: Config) -> None:
-    """The energy profiles must exist (packaged names joined by '+', or a YAML file)."""
-    try:
-        from fedhub import energy
-    except ImportError:
-        return
-    try:
-        energy.load_profiles(cfg.energy.profiles)
-    except (ValueError, OSError) as exc:
-        raise ConfigError("energy.profiles", f"got {cfg.energy.profiles!r}: {exc}") from None
+# ---------------------------------------------------------------------------------------------
+# Building a Config from plain data; errors with path, value and what is allowed
+# ---------------------------------------------------------------------------------------------
 
 
-def _check_cross(cfg: Config) -> None:
-    t, p, r, e = cfg.topology, cfg.protocol, cfg.replay, cfg.explore
-    if t.explorer_uavs > t.uavs_per_cluster:
-        raise ConfigError("topology.explorer_uavs", f"got {t.explorer_uavs}, must be ≤ "
-                          f"topology.uavs_per_cluster = {t.uavs_per_cluster}")
-    if t.explorer_uavs % t.explorer_procs:
-        raise ConfigError("topology.explorer_uavs", f"got {t.explorer_uavs}, must be a multiple of "
-                          f"topology.explorer_procs = {t.explorer_procs}")
-    per_proc = t.explorer_uavs // t.explorer_procs
-    if per_proc % t.envs_per_explorer:
-        raise ConfigError("topology.envs_per_explorer", f"got {t.envs_per_explorer}, must divide the "
-                          f"explorer UAVs per process = {per_proc}")
-    if p.K > t.uavs_per_cluster:
-        raise ConfigError("protocol.K", f"got {p.K}, must be ≤ topology.uavs_per_cluster = "
-                          f"{t.uavs_per_cluster} (K distinct UAVs of the cluster)")
-    if t.learner_procs > p.K:
-        raise ConfigError("topology.learner_procs", f"got {t.learner_procs}, must be ≤ protocol.K = "
-                          f"{p.K} (each learner process serves at least one logical learner)")
-    if r.capacity < p.budget:
-        raise ConfigError("replay.capacity", f"got {r.capacity}, must be ≥ protocol.budget = "
-                          f"{p.budget} (a round's experience must fit)")
-    if r.beta_final < r.beta0:
-        raise ConfigError("replay.beta_final", f"got {r.beta_final}, must be ≥ replay.beta0 = {r.beta0}")
-    if e.eps_end > e.eps_start:
-        raise ConfigError("explore.eps_end", f"got {e.eps_end}, must be ≤ explore.eps_start = "
-                          f"{e.eps_start}")
-    if p.diag_samples < p.b:
-        raise ConfigError("protocol.diag_samples", f"got {p.diag_samples}, must be ≥ protocol.b = {p.b}")
+def _check_env(info: ValidationInfo) -> bool:
+    return bool((info.context or {}).get("check_env", True))
+
+
+def _clean(msg: str) -> str:
+    for prefix in ("Value error, ", "Assertion failed, "):
+        if msg.startswith(prefix):
+            msg = msg[len(prefix):]
+    return msg
+
+
+def _lookup(data: Any, parts: list[str]) -> Any:
+    for part in parts:
+        if not isinstance(data, dict) or part not in data:
+            return None
+        data = data[part]
+    return data
+
+
+def _config_error(exc: ValidationError, data: Any) -> ConfigError:
+    err = exc.errors(include_url=False)[0]
+    loc = [str(x) for x in err["loc"]]
+    rule = (err.get("ctx") or {}).get("error")
+    if isinstance(rule, RuleError):
+        return ConfigError(".".join([*loc, rule.path]) if rule.path else ".".join(loc), rule.message)
+    names = []  # the field path: stop at list indices and pydantic's union/function tags
+    for part in loc:
+        if part.isdigit() or "[" in part or part in ("function-after", "function-before"):
+            break
+        names.append(part)
+    path = ".".join(names)
+    if err["type"] == "extra_forbidden":
+        parent = _field_at(names[:-1])
+        cls = parent.annotation if parent is not None else Config
+        allowed = ", ".join(n for n, _ in _file_fields(cls))
+        where = ".".join(names[:-1]) or "config"
+        return ConfigError(path, f"unknown key in {where}; allowed keys: {allowed}")
+    value = _lookup(data, names)
+    info = _field_at(names)
+    if info is not None and _is_model(info.annotation):
+        allowed = ", ".join(n for n, _ in _file_fields(info.annotation))
+        return ConfigError(path, f"got {value!r}, expected a mapping with keys {allowed}")
+    allowed = allowed_text(info) if info is not None else _clean(err["msg"])
+    extra = info.json_schema_extra if info is not None else None
+    if err["type"] in ("greater_than", "greater_than_equal", "less_than", "less_than_equal") and \
+            not (isinstance(extra, dict) and "allowed" in extra):
+        return ConfigError(path, f"got {value!r}, out of range: allowed {_range_text(info)}"
+                           if info is not None else f"got {value!r}: {_clean(err['msg'])}")
+    if err["type"] == "finite_number":
+        return ConfigError(path, f"got {value!r}, expected a finite number")
+    if err["type"] == "literal_error":
+        return ConfigError(path, f"got {value!r}, allowed: {allowed}")
+    return ConfigError(path, f"got {value!r}, expected {allowed}")
 
 
 def from_dict(data: Any, *, check_env: bool = True) -> Config:
     """Build and validate a Config from plain data (a parsed YAML mapping)."""
-    cfg = _build(Config, data, "")
-    _check_cross(cfg)
-    if check_env:
-        _check_env_params(cfg)
-        _check_energy(cfg)
-    return cfg
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("", f"a config must be a mapping at the top level, got "
+                          f"{type(data).__name__}")
+    try:
+        return Config.model_validate(data, context={"check_env": check_env})
+    except ValidationError as exc:
+        raise _config_error(exc, data) from None
 
 
-def to_dict(cfg: Any) -> dict:
-    """The config as plain data (nested dicts, lists, scalars)."""
-    return dataclasses.asdict(cfg)
+def to_dict(cfg: BaseModel) -> dict:
+    """The config (or a section) as plain data: what crosses a process boundary."""
+    return cfg.model_dump(mode="json")
 
 
 # ---------------------------------------------------------------------------------------------
-# Overrides, loading, dumping
+# Overrides, built-in configs, loading, dumping
 # ---------------------------------------------------------------------------------------------
 
 
@@ -416,8 +673,6 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...] = ()) -> dict:
     """Return a copy of `data` with every `a.b=c` override set (creating mappings as needed)."""
-    import copy
-
     data = copy.deepcopy(data) if data else {}
     for text in overrides or ():
         parts, value = parse_override(text)
@@ -434,6 +689,26 @@ def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...] = ()) -> 
     return data
 
 
+def builtin_configs() -> dict[str, Path]:
+    """The configs shipped in the package (the repository's configs/ folder): name → file."""
+    root = resources.files("fedhub.configs")
+    return {Path(p.name).stem: Path(str(p)) for p in sorted(root.iterdir(), key=lambda p: p.name)
+            if p.name.endswith(".yaml")}
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    """The config file a command means: an existing path, else a built-in name (`smoke`)."""
+    p = Path(name_or_path)
+    if p.exists():
+        return p
+    builtins = builtin_configs()
+    key = p.name[:-5] if p.name.endswith(".yaml") else p.name
+    if str(name_or_path) in builtins or (p.parent == Path("configs") and key in builtins):
+        return builtins[key]
+    raise ConfigError("", f"no config file {str(p)!r} and no built-in config of that name; "
+                      f"built-in: {', '.join(builtins)}")
+
+
 def _read_yaml(text: str, source: str) -> dict:
     try:
         data = yaml.safe_load(text)
@@ -444,6 +719,34 @@ def _read_yaml(text: str, source: str) -> dict:
     if not isinstance(data, dict):
         raise ConfigError("", f"{source} must hold a mapping at the top level, got {type(data).__name__}")
     return data
+
+
+def _read_file(p: Path) -> str:
+    try:
+        if p.is_dir():
+            raise ConfigError("", f"{str(p)!r} is a directory, not a config file")
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ConfigError("", f"{str(p)!r} is {size:,} bytes; a config file is at most "
+                              f"{MAX_FILE_BYTES:,} (is it the right file?)")
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError("", f"cannot read config {str(p)!r}: {exc.strerror}") from None
+    if b"\x00" in raw:
+        raise ConfigError("", f"{str(p)!r} is a binary file, not a YAML config")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError("", f"{str(p)!r} is not UTF-8 text ({exc.reason} at byte {exc.start}); "
+                          "a config is a YAML text file") from None
+    if _only_comments(text):
+        raise ConfigError("", f"{str(p)!r} is empty; write '{{}}' to run on the defaults, or "
+                              "start from `fedhub init`")
+    return text
+
+
+def _only_comments(text: str) -> bool:
+    return all(not line.strip() or line.lstrip().startswith("#") for line in text.splitlines())
 
 
 def loads(text: str, overrides: list[str] | tuple[str, ...] = (), *, name: str = "",
@@ -458,21 +761,42 @@ def loads(text: str, overrides: list[str] | tuple[str, ...] = (), *, name: str =
 
 def load(path: str | Path | None, overrides: list[str] | tuple[str, ...] = (), *,
          check_env: bool = True) -> Config:
-    """Read a YAML config file (None: defaults only), apply `a.b=c` overrides, validate."""
+    """Read a YAML config file or built-in name (None: defaults only), apply `a.b=c` overrides,
+    validate."""
     if path is None:
         return loads("", overrides, name="default", check_env=check_env)
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError("", f"cannot read config {str(p)!r}: {exc.strerror}") from None
-    data = apply_overrides(_read_yaml(text, str(p)), overrides)
+    p = resolve(path)
+    data = apply_overrides(_read_yaml(_read_file(p), str(path)), overrides)
     cfg = from_dict(data, check_env=check_env)
     if not cfg.run.name:
         cfg.run.name = p.stem
     return cfg
 
 
+def _file_data(cfg: Config) -> dict:
+    data = cfg.model_dump(mode="json")
+    for name in DQN_DERIVED:
+        data["dqn"].pop(name, None)
+    return data
+
+
 def dump(cfg: Config) -> str:
     """The resolved config as YAML (loads back to an equal Config)."""
-    return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=False, allow_unicode=True)
+    return yaml.safe_dump(_file_data(cfg), sort_keys=False, default_flow_style=None,
+                          allow_unicode=True, width=100)
+
+
+def commented(cfg: Config | None = None) -> str:
+    """The config as YAML with every field's doc and allowed values as comments (`fedhub init`)."""
+    cfg = cfg or Config()
+    data = _file_data(cfg)
+    lines = []
+    for section, info in _file_fields(Config):
+        lines.append(f"# {info.description}")
+        lines.append(f"{section}:")
+        for name, finfo in _file_fields(info.annotation):
+            value = yaml.safe_dump({name: data[section][name]}, default_flow_style=True,
+                                   allow_unicode=True, width=1000).strip()[1:-1]
+            doc = " ".join((finfo.description or "").split())
+            lines.append(f"  {value}  # {doc} [{allowed_text(finfo)}]")
+    return "\n".join(lines) + "\n"

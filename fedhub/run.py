@@ -185,7 +185,8 @@ def _init_system(run_dir: Path, cfg: config_mod.Config):
     from fedhub import runtime as rt
 
     r = cfg.runtime
-    return rt.init(str(run_dir), mode=r.mode, heartbeat_interval=r.heartbeat_interval_s,
+    return rt.init(str(run_dir), mode=r.mode, transport=r.transport, host=r.host,
+                   curve_keys=r.curve_keys, heartbeat_interval=r.heartbeat_interval_s,
                    heartbeat_liveness=r.liveness, start_method=r.start_method,
                    preload=preload_modules(),
                    threads_per_actor=r.torch_threads)

@@ -40,7 +40,7 @@ def test_yaml_overrides_defaults_and_set_overrides_yaml():
     assert cfg.protocol.K == 32 and cfg.protocol.b == 32          # --set beats YAML, YAML stays
     assert cfg.replay.kind == "uniform"
     assert cfg.protocol.budget == config.ProtocolConfig().budget  # untouched default
-    assert cfg.dqn.hidden == [64, 64, 64] and cfg.dqn.lr == pytest.approx(1e-4)
+    assert cfg.dqn.hidden == (64, 64, 64) and cfg.dqn.lr == pytest.approx(1e-4)
     assert cfg.protocol.energy_aware_leach is True
     assert cfg.env.params == {"max_steps": 40}
 
@@ -106,8 +106,8 @@ def test_malformed_override_and_yaml():
 def test_every_field_has_a_doc_and_a_valid_default():
     fields = list(config.iter_fields())
     assert len(fields) > 50
-    for path, _tp, _default, meta in fields:
-        assert meta["doc"], f"{path} has no doc"
+    for path, _tp, _default, info in fields:
+        assert info.description, f"{path} has no doc"
     assert config.from_dict({}) == config.Config()
 
 

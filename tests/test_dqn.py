@@ -162,9 +162,9 @@ def test_numpy_forward_matches_the_torch_network():
 
 
 def test_config_rejects_unknown_choices():
-    with pytest.raises(ValueError, match="allowed"):
+    with pytest.raises(ValueError, match="'adam' or 'sgd'"):
         dqn.DQNConfig(optimizer="rmsprop")
-    with pytest.raises(ValueError, match="allowed"):
+    with pytest.raises(ValueError, match="'bmm' or 'vmap'"):
         dqn.DQNConfig(backend="jax")
     with pytest.raises(ValueError, match="local_steps"):
         dqn.DQNConfig(local_steps=0)

@@ -42,7 +42,7 @@ def test_params_are_frozen_dataclasses_with_overrides(name):
     cls = envs.params_class(name)
     p = envs.make_params(name, max_steps=7, wind_dir_deg=[10, 20])
     assert isinstance(p, cls) and p.max_steps == 7 and p.wind_dir_deg == (10.0, 20.0)
-    with pytest.raises(AttributeError):
+    with pytest.raises((AttributeError, ValueError)):  # frozen (pydantic: ValidationError)
         p.max_steps = 3
 
 

@@ -19,6 +19,7 @@ from fedhub.envs.core import (
     META_COLUMNS,
     CoreParams,
     Outcome,
+    ParamsError,
     VecStep,
     VecUAVEnv,
     build_params,
@@ -30,7 +31,7 @@ from fedhub.envs.sd_fire import SDFireParams, SDFireVec
 
 __all__ = [
     "ACTION_NAMES", "ENV_NAMES", "EPISODE_COLUMNS", "META_COLUMNS", "CoreParams", "Outcome",
-    "PDChemParams", "SDFireParams", "UAVParallelEnv", "VecStep", "VecUAVEnv", "evaluate",
+    "PDChemParams", "ParamsError", "SDFireParams", "UAVParallelEnv", "VecStep", "VecUAVEnv", "evaluate",
     "failure_probability", "heuristic_policy", "key_indicator", "make", "make_vec",
     "params_class", "power", "random_policy",
 ]
@@ -49,12 +50,13 @@ def _world(name: str) -> tuple[type, type]:
 
 
 def params_class(name: str) -> type:
-    """The frozen dataclass of `name`'s parameters (fields documented with units)."""
+    """The frozen pydantic model of `name`'s parameters (fields documented with units)."""
     return _world(name)[0]
 
 
 def make_params(name: str, **overrides) -> CoreParams:
-    """`params_class(name)(**overrides)` with unknown names rejected (message lists the allowed ones)."""
+    """`name`'s parameters with `overrides` validated (unknown names, types, ranges): a pydantic
+    `ValidationError` (a ValueError) names the parameter."""
     return build_params(_world(name)[0], overrides)
 
 

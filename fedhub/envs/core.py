@@ -10,13 +10,12 @@ world: how episodes are drawn, how actions move a UAV, what Z is, and extra obse
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
-from dataclasses import dataclass, field, fields
-from typing import NamedTuple
+from typing import Annotated, NamedTuple
 
 import numpy as np
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PositiveFloat, ValidationError
 
 from fedhub.envs import power
 
@@ -101,19 +100,33 @@ def failure_probability(z: np.ndarray, slope: float, z50: float) -> np.ndarray:
     return out
 
 
-def _range(lo: float, hi: float):
-    return field(default=(float(lo), float(hi)))
+def _ordered(v: tuple[float, float]) -> tuple[float, float]:
+    if v[0] > v[1]:
+        raise ValueError(f"a range (lo, hi) needs lo <= hi, got {v!r}")
+    return v
 
 
-@dataclass(frozen=True)
-class CoreParams:
+Range = Annotated[tuple[float, float], AfterValidator(_ordered)]
+"""A per-episode range (lo, hi), drawn uniformly; lo <= hi."""
+Extent = tuple[PositiveFloat, PositiveFloat, PositiveFloat]
+"""Three positive extents (x, y, z), m."""
+Period = Annotated[float, Field(gt=0.0)]
+"""A positive time, s."""
+Steps = Annotated[int, Field(strict=True, ge=1)]
+"""A positive number of steps."""
+
+
+class CoreParams(BaseModel):
     """Parameters every world shares. Units are in the names; `(lo, hi)` tuples are per-episode ranges."""
 
-    size_m: tuple = (800.0, 800.0, 150.0)
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True,
+                              allow_inf_nan=False)
+
+    size_m: Extent = (800.0, 800.0, 150.0)
     """Workspace extent (x, y, z), m; the box [0, x] x [0, y] x [0, z]; leaving it (or z < 0) is OUT_OF_BOUNDS."""
-    dt_s: float = 2.0
+    dt_s: Period = 2.0
     """Control period, s."""
-    max_steps: int = 80
+    max_steps: Steps = 80
     """Episode horizon, steps; a UAV still flying then is truncated with outcome TIMEOUT."""
     goal_radius_m: float = 30.0
     """Success when the UAV is within this 3D distance of its goal (PD-Chem) or the fire head target (SD-Fire), m."""
@@ -141,40 +154,28 @@ class CoreParams:
     """Name of the FlightProfile in fedhub/profiles/flight.yaml (or a path to such a YAML file)."""
 
 
-def _check_params(params: CoreParams) -> None:
-    for f in fields(params):
-        v = getattr(params, f.name)
-        if isinstance(f.default, tuple) and len(f.default) == 2 and f.name != "size_m":
-            if not (isinstance(v, tuple) and len(v) == 2 and float(v[0]) <= float(v[1])):
-                raise ValueError(f"parameter {f.name!r} must be a range (lo, hi) with lo <= hi, got {v!r}")
-    if len(params.size_m) != 3 or min(params.size_m) <= 0:
-        raise ValueError(f"size_m must be three positive extents, got {params.size_m!r}")
-    if params.dt_s <= 0 or params.max_steps < 1:
-        raise ValueError("dt_s must be > 0 and max_steps >= 1")
+class ParamsError(ValueError):
+    """A bad env parameter: `key` names it (None: the whole mapping), `reason` says what is wrong."""
+
+    def __init__(self, key: str | None, reason: str):
+        self.key, self.reason = key, reason
+        super().__init__(f"parameter {key!r}: {reason}" if key else reason)
 
 
-def build_params(cls: type, overrides: dict) -> CoreParams:
-    """`cls(**overrides)`, rejecting unknown names with the list of allowed ones; lists become tuples."""
-    allowed = [f.name for f in fields(cls)]
-    unknown = sorted(set(overrides) - set(allowed))
-    if unknown:
-        raise ValueError(f"unknown parameter(s) {unknown} for {cls.__name__}; allowed: {allowed}")
-    kw = {}
-    types = {f.name: f.default for f in fields(cls)}
-    for k, v in overrides.items():
-        d = types[k]
-        if isinstance(d, tuple):
-            v = tuple(float(x) for x in v) if not isinstance(v, str) else v
-        elif isinstance(d, bool):
-            v = bool(v)
-        elif isinstance(d, int):
-            v = int(v)
-        elif isinstance(d, float):
-            v = float(v)
-        kw[k] = v
-    p = cls(**kw)
-    _check_params(p)
-    return p
+def build_params(cls: type[CoreParams], overrides: dict) -> CoreParams:
+    """`cls` validated from `overrides`; unknown names (with the allowed ones listed), wrong
+    types and bad ranges raise `ParamsError` naming the parameter."""
+    try:
+        return cls.model_validate(dict(overrides))
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        key = str(err["loc"][0]) if err["loc"] else None
+        if err["type"] == "extra_forbidden":
+            raise ParamsError(key, f"unknown parameter of {cls.__name__}; allowed: "
+                              f"{', '.join(cls.model_fields)}") from None
+        value = overrides.get(key, err.get("input")) if key else overrides
+        msg = err["msg"].removeprefix("Value error, ")
+        raise ParamsError(key, f"got {value!r}: {msg}") from None
 
 
 class VecStep(NamedTuple):
@@ -471,4 +472,4 @@ class VecUAVEnv:
 
     def describe(self) -> dict:
         """Parameters as a plain dict (for logs and docs)."""
-        return dataclasses.asdict(self.params)
+        return self.params.model_dump()

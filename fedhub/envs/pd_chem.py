@@ -10,12 +10,21 @@ locally and by failing in it. Actions are velocity commands (8 headings, up, dow
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
+from pydantic import field_validator
 
 from fedhub.envs import power
-from fedhub.envs.core import DIRECTIONS, CoreParams, VecUAVEnv, _range, rows_of
+from fedhub.envs.core import (
+    DIRECTIONS,
+    CoreParams,
+    Extent,
+    Period,
+    Range,
+    Steps,
+    VecUAVEnv,
+    rows_of,
+)
 
 # Briggs (1973) open-country dispersion: sigma_y = ay x (1 + 1e-4 x)^-1/2, sigma_z = az x (1 + bz x)^pz.
 BRIGGS = {
@@ -30,36 +39,42 @@ _COS90 = np.array([1.0, 0.0, -1.0, 0.0])
 _SIN90 = np.array([0.0, 1.0, 0.0, -1.0])
 
 
-@dataclass(frozen=True)
 class PDChemParams(CoreParams):
     """PD-Chem parameters (shared ones documented in CoreParams)."""
 
-    size_m: tuple = (800.0, 800.0, 150.0)
+    size_m: Extent = (800.0, 800.0, 150.0)
     """Workspace extent (x, y, z), m."""
-    dt_s: float = 2.0
+    dt_s: Period = 2.0
     """Control period, s."""
-    max_steps: int = 80
+    max_steps: Steps = 80
     """Episode horizon, steps."""
     speed_mps: float = 10.0
     """Commanded flight speed of a velocity command, m/s (one step moves speed * dt)."""
-    start_alt_m: tuple = _range(15.0, 40.0)
+    start_alt_m: Range = (15.0, 40.0)
     """Start and goal altitude range, m."""
     margin_m: float = 60.0
     """Starts lie this far inside one edge of the workspace, goals this far inside the opposite edge (+ jitter), m."""
-    source_along_frac: tuple = _range(0.35, 0.65)
+    source_along_frac: Range = (0.35, 0.65)
     """Leak source position along the start->goal axis, fraction of the workspace."""
-    source_across_frac: tuple = _range(0.2, 0.8)
+    source_across_frac: Range = (0.2, 0.8)
     """Leak source position across the start->goal axis, fraction of the workspace."""
-    source_height_m: tuple = _range(5.0, 30.0)
+    source_height_m: Range = (5.0, 30.0)
     """Effective release height H (incl. plume rise), m."""
-    emission_g_s: tuple = _range(100.0, 400.0)
+    emission_g_s: Range = (100.0, 400.0)
     """Leak rate Q, g/s."""
-    wind_speed_mps: tuple = _range(2.0, 6.0)
+    wind_speed_mps: Range = (2.0, 6.0)
     """Mean wind speed u at release height, m/s."""
-    wind_dir_deg: tuple = _range(0.0, 360.0)
+    wind_dir_deg: Range = (0.0, 360.0)
     """Direction the wind blows towards, degrees counter-clockwise from +x."""
     stability_classes: str = "ABCDEF"
     """Pasquill stability classes drawn from (uniformly) per episode."""
+
+    @field_validator("stability_classes")
+    @classmethod
+    def _pasquill(cls, v: str) -> str:
+        if not v or set(v.upper()) - set(BRIGGS):
+            raise ValueError(f"stability_classes must be letters from 'ABCDEF', got {v!r}")
+        return v
     virtual_source_m: float = 20.0
     """Virtual-source offset added to the downwind distance (keeps the plume finite at the source), m."""
     c_ref_g_m3: float = 0.01

@@ -11,24 +11,31 @@ turbulence near the front punishes very high speed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from fedhub.envs.core import DIRECTIONS, CoreParams, VecUAVEnv, _range, norm_rows, rows_of
+from fedhub.envs.core import (
+    DIRECTIONS,
+    CoreParams,
+    Extent,
+    Period,
+    Range,
+    Steps,
+    VecUAVEnv,
+    norm_rows,
+    rows_of,
+)
 
 BRAKE = len(DIRECTIONS)  # extra action: decelerate against the current velocity
 
 
-@dataclass(frozen=True)
 class SDFireParams(CoreParams):
     """SD-Fire parameters (shared ones documented in CoreParams)."""
 
-    size_m: tuple = (2000.0, 2000.0, 250.0)
+    size_m: Extent = (2000.0, 2000.0, 250.0)
     """Workspace extent (x, y, z), m."""
-    dt_s: float = 1.0
+    dt_s: Period = 1.0
     """Control period, s."""
-    max_steps: int = 100
+    max_steps: Steps = 100
     """Episode horizon, steps."""
     goal_radius_m: float = 30.0
     """Interception radius around the target point above the fire head, m."""
@@ -44,21 +51,21 @@ class SDFireParams(CoreParams):
     """Linear drag coefficient: dv/dt = a - drag * v, 1/s."""
     intercept_alt_m: float = 30.0
     """Altitude of the interception target above the fire head, m."""
-    start_dist_m: tuple = _range(400.0, 700.0)
+    start_dist_m: Range = (400.0, 700.0)
     """Start distance from the fire head (horizontal), m."""
-    start_bearing_deg: tuple = _range(-90.0, 90.0)
+    start_bearing_deg: Range = (-90.0, 90.0)
     """Start bearing from the head relative to the wind direction (0 = straight ahead of the fire), degrees."""
-    start_alt_m: tuple = _range(20.0, 60.0)
+    start_alt_m: Range = (20.0, 60.0)
     """Start altitude, m."""
     head_offset_m: float = 200.0
     """The fire head starts within this distance of the workspace centre (per axis), m."""
-    head_rate_mps: tuple = _range(0.5, 2.0)
+    head_rate_mps: Range = (0.5, 2.0)
     """Head rate of spread, m/s."""
-    midflame_wind_mps: tuple = _range(1.0, 3.5)
+    midflame_wind_mps: Range = (1.0, 3.5)
     """Midflame wind speed (sets the ellipse's length-to-breadth ratio), m/s."""
-    wind_dir_deg: tuple = _range(0.0, 360.0)
+    wind_dir_deg: Range = (0.0, 360.0)
     """Direction the fire spreads towards, degrees counter-clockwise from +x."""
-    burn_time_s: tuple = _range(300.0, 900.0)
+    burn_time_s: Range = (300.0, 900.0)
     """Time since ignition at the start of an episode, s."""
     flame_flux_kw_m2: float = 60.0
     """Radiant heat flux at the front, kW/m^2."""

@@ -14,7 +14,6 @@ Parameters cross process boundaries as `Params`: flat dicts of float32 numpy arr
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -22,51 +21,9 @@ import torch
 from torch import nn
 
 from fedhub.rl import policy
+from fedhub.rl.dqn_config import BACKENDS, OPTIMIZERS, DQNConfig  # noqa: F401 (re-exported)
 
 Params = dict[str, np.ndarray]
-
-BACKENDS = ("bmm", "vmap")
-OPTIMIZERS = ("adam", "sgd")
-
-
-@dataclass
-class DQNConfig:
-    hidden: tuple[int, ...] = (128, 128)
-    """widths of the Q-network's hidden layers (Linear-ReLU MLP)"""
-    lr: float = 1e-3
-    """learning rate of every learner's local optimizer"""
-    gamma: float = 0.99
-    """discount factor"""
-    optimizer: str = "adam"
-    """local optimizer: "adam" or "sgd" (plain, no momentum)"""
-    local_steps: int = 1
-    """gradient steps each learner takes per round, all on its own minibatch of b transitions"""
-    huber_delta: float = 1.0
-    """Huber loss threshold: quadratic for |δ| below it, linear above"""
-    grad_clip: float | None = None
-    """clip each learner's gradient to this global L2 norm (None: no clipping)"""
-    adam_betas: tuple[float, float] = (0.9, 0.999)
-    """Adam's moment decay rates"""
-    adam_eps: float = 1e-8
-    """Adam's denominator epsilon"""
-    double_dqn: bool = True
-    """pick the bootstrap action with the online network and value it with the target network"""
-    target_sync_rounds: int = 1
-    """copy θ into the target network every this many rounds (done by the caller)"""
-    backend: str = "bmm"
-    """batched computation: "bmm" (stacked batched matmuls) or "vmap" (torch.func); equal results
-    and speed level within noise here (docs/benchmarks.md, "Learning core")"""
-    torch_threads: int | None = 1
-    """torch intra-op threads in this process; one per actor so processes do not oversubscribe"""
-
-    def __post_init__(self):
-        self.hidden = tuple(int(h) for h in self.hidden)
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"dqn.optimizer {self.optimizer!r} unknown; allowed: {OPTIMIZERS}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"dqn.backend {self.backend!r} unknown; allowed: {BACKENDS}")
-        if self.local_steps < 1:
-            raise ValueError(f"dqn.local_steps must be >= 1, got {self.local_steps}")
 
 
 class UpdateResult(NamedTuple):
