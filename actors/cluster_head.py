@@ -20,7 +20,7 @@ import numpy as np
 
 from fedhub.actors.calls import gather
 from fedhub.actors.learner import UPDATE_COLUMNS
-from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates
+from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates, RoundPlan
 from fedhub.config import Config, section_of
 
 _TAG_SAMPLE = 0x5A
@@ -87,15 +87,15 @@ class ClusterHead:
                                  "error": type(exc).__name__})
         return gather(calls, self._timeout(), self.cfg.runtime.retry_attempts, note)
 
-    def _collect(self, plan: dict, theta: dict, eps: float) -> tuple[dict, dict, list[dict]]:
+    def _collect(self, plan: RoundPlan, theta: dict, eps: float) -> tuple[dict, dict, list[dict]]:
         """Exactly B transitions from the explorers, with the UAV id of each row."""
-        t = int(plan["round"])
-        shares = split(plan["budget"], len(self.explorers))
+        t = plan.round
+        shares = split(plan.budget, len(self.explorers))
         calls = [(lambda h=h, n=n: h.collect.remote(t, theta, eps, n))
                  for h, n in zip(self.explorers, shares, strict=True)]
         replies = [Collected.from_wire(r) for r in self._gather(calls, "explorer", t)]
         events, tables, ends = [], [], []
-        per_proc = len(plan["explorers"]) // len(self.explorers)
+        per_proc = len(plan.explorers) // len(self.explorers)
         for j, (rep, n) in enumerate(zip(replies, shares, strict=True)):
             rows = rep.transitions
             got = len(rows["action"]) if rows else 0
@@ -110,7 +110,7 @@ class ClusterHead:
             if got:
                 # The plan names which UAVs explore this round; explorer j's env slots are flown
                 # by plan.explorers[j*per_proc:(j+1)*per_proc], in order (E_fly goes to them).
-                uav_of_slot = np.asarray(plan["explorers"][j * per_proc:(j + 1) * per_proc], np.int64)
+                uav_of_slot = np.asarray(plan.explorers[j * per_proc:(j + 1) * per_proc], np.int64)
                 rows = dict(rows)
                 rows["uav"] = uav_of_slot[rows["slot"] % len(uav_of_slot)]
                 tables.append(rows)
@@ -120,12 +120,13 @@ class ClusterHead:
         return table, ep, events
 
     def run_round(self, plan: dict, theta: dict, target: dict, eps: float, beta: float) -> dict:
-        """One EC-HFRL round of this cluster (plan: `scheduler.ClusterPlan.to_dict()`); returns a
+        """One EC-HFRL round of this cluster (plan: a `RoundPlan` message); returns a
         `ClusterRound` message."""
         from fedhub import metrics
         from fedhub.rl import fedavg
 
-        t = int(plan["round"])
+        plan = RoundPlan.from_wire(plan)
+        t = plan.round
         self.retries = []
         table, ep, events = self._collect(plan, theta, eps)
         used = len(table["action"]) if table else 0
@@ -143,7 +144,7 @@ class ClusterHead:
         learned = len(self.buffer) >= max(1, self.cfg.protocol.learn_starts)
         model = ucr = td_loss = indices = None
         if learned:
-            learners = list(plan["active_learners"])
+            learners = list(plan.active_learners)
             if len(learners) != self.K or len(set(learners)) != self.K:
                 raise ValueError(f"round {t}: plan has {len(learners)} learners "
                                  f"({len(set(learners))} distinct), K = {self.K}")
@@ -166,26 +167,26 @@ class ClusterHead:
             model = fedavg.fedavg(stacked, names=[f"cluster {self.cluster} UAV {u}" for u in learners])
             ucr, td_loss = float(metrics.ucr(s.indices)), float(np.mean(loss))
             self.energy_model.learning_round(self.ledger, t, self.cluster, learners,
-                                             int(plan["cluster_head"]), theta)
+                                             plan.cluster_head, theta)
         if self.log_dir is not None:
             self._log(t, plan, table, slots, indices)
         n_uavs = self.cfg.topology.uavs_per_cluster
         uav_energy = (self.ledger.array()[t, self.cluster].sum(-1) if t < self.ledger.shape[0]
                       else np.zeros(n_uavs))
         return ClusterRound(
-            round=t, cluster=self.cluster, cluster_head=int(plan["cluster_head"]),
-            budget=int(plan["budget"]), budget_used=int(used), buffer_size=len(self.buffer),
-            active_learners=[int(u) for u in plan["active_learners"]], learned=bool(learned),
+            round=t, cluster=self.cluster, cluster_head=plan.cluster_head,
+            budget=plan.budget, budget_used=int(used), buffer_size=len(self.buffer),
+            active_learners=list(plan.active_learners), learned=bool(learned),
             ucr=ucr, td_loss=td_loss, model=model,
             energy={k: float(v) for k, v in self.ledger.round_terms(t, self.cluster).items()},
             uav_energy=np.asarray(uav_energy, np.float64), events=events,
             retries=list(self.retries)).to_wire()
 
-    def _log(self, t: int, plan: dict, table: dict, slots: np.ndarray, indices) -> None:
+    def _log(self, t: int, plan: RoundPlan, table: dict, slots: np.ndarray, indices) -> None:
         """Durable experience log: this round's new transitions, their buffer slots and the K
         minibatches' indices (UCR can be recomputed from it)."""
-        arrays = {"slots": slots, "active_learners": np.asarray(plan["active_learners"], np.int64),
-                  "explorers": np.asarray(plan["explorers"], np.int64),
+        arrays = {"slots": slots, "active_learners": np.asarray(plan.active_learners, np.int64),
+                  "explorers": np.asarray(plan.explorers, np.int64),
                   "indices": indices if indices is not None else np.zeros((0, self.b), np.int64)}
         for k, v in (table or {}).items():
             arrays[f"tr/{k}"] = v

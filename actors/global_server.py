@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from fedhub.actors.calls import gather
-from fedhub.actors.messages import ClusterRound, Diagnosis, RoundResult
+from fedhub.actors.messages import ClusterRound, Diagnosis, RoundPlan, RoundResult
 from fedhub.config import Config, section_of
 
 TERMS = ("fly", "train", "comm", "agg")
@@ -122,7 +122,8 @@ class GlobalServer:
         eps, beta = self.epsilon(t), self.beta(t)
         theta, target = self.theta, self.target
         timeout = cfg.runtime.call_timeout_s
-        calls = [(lambda h=h, pl=pl: h.run_round.remote(pl.to_dict(), theta, target, eps, beta))
+        calls = [(lambda h=h, pl=pl: h.run_round.remote(RoundPlan.of(pl).to_wire(), theta, target,
+                                                         eps, beta))
                  for h, pl in zip(self.cluster_heads, plans, strict=True)]
         results = [ClusterRound.from_wire(r) for r in gather(calls, timeout, 0)]
         events = []

@@ -3,7 +3,7 @@
 The runtime's codec carries plain data (dicts, lists, numpy arrays), so each message crosses a
 process boundary as `msg.to_wire()` (a flat dict with a version `v`) and is rebuilt with
 `Cls.from_wire(d)`, which rejects another version or missing fields with a clear error.
-Requests are the scheduler's `ClusterPlan.to_dict()` plus θ and scalars.
+Requests whose arguments are more than θ and scalars are messages too (`RoundPlan`).
 """
 
 from __future__ import annotations
@@ -40,6 +40,29 @@ class _Message:
         if missing:
             raise MessageError(f"{cls.__name__} message lacks {missing}")
         return cls(**{n: d[n] for n in names})
+
+
+@dataclass
+class RoundPlan(_Message):
+    """GlobalServer → ClusterHead: what cluster `cluster` does in round `round` (the scheduler's
+    `ClusterPlan`; UAV ids are local to the cluster)."""
+
+    round: int
+    cluster: int
+    explorers: list[int]
+    """UAVs that fly this round; explorer process j's env slots are flown by a contiguous share"""
+    budget: int
+    """B: exactly this many new transitions enter the cluster's replay this round"""
+    active_learners: list[int]
+    """the K active learners (sorted)"""
+    cluster_head: int
+    """the LEACH-elected UAV that aggregates (pays E_agg)"""
+
+    @classmethod
+    def of(cls, plan) -> RoundPlan:
+        """From a `fedhub.scheduler.ClusterPlan`."""
+        return cls(int(plan.round), int(plan.cluster), [int(u) for u in plan.explorers],
+                   int(plan.budget), [int(u) for u in plan.active_learners], int(plan.cluster_head))
 
 
 @dataclass

@@ -198,7 +198,7 @@ def test_cluster_head_verifies_the_budget_and_reports_a_shortfall(tmp_path):
     # Prepare: one cluster head wired to a short explorer and a learner (local mode).
     from fedhub import runtime as rt
     from fedhub.actors.cluster_head import ClusterHead
-    from fedhub.actors.messages import ClusterRound
+    from fedhub.actors.messages import ClusterRound, RoundPlan
     from fedhub.scheduler import Scheduler
 
     cfgd = config.to_dict(_cfg("topology.clusters=1", "topology.learner_procs=1"))
@@ -210,7 +210,7 @@ def test_cluster_head_verifies_the_budget_and_reports_a_shortfall(tmp_path):
                                                     cfgd["dqn"], 1, 1))
         ch = system.spawn(ClusterHead, name="ch", args=(0, cfgd, spec, str(tmp_path)))
         rt.get(ch.connect.remote([ex], [le]), timeout=10)
-        plan = Scheduler(1, 8, 4, B, cfgd["protocol"]["K"], 0).plan(0)[0].to_dict()
+        plan = RoundPlan.of(Scheduler(1, 8, 4, B, cfgd["protocol"]["K"], 0).plan(0)[0]).to_wire()
         theta = dqn.init_params(spec["obs_dim"], spec["n_actions"], tuple(cfgd["dqn"]["hidden"]), 0)
         # Execute
         res = ClusterRound.from_wire(rt.get(ch.run_round.remote(plan, theta, theta, 1.0, 0.4),

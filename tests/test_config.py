@@ -127,3 +127,182 @@ def test_config_reference_doc_is_current():
     res = subprocess.run([sys.executable, "ops/gen_config_docs.py", "--check"], capture_output=True,
                          text=True, cwd=ROOT)
     assert res.returncode == 0, res.stderr
+
+
+# ---- bad config files never start anything (exit 2, no run dir) -------------------------------
+
+
+def _fedhub(*args, cwd=ROOT, timeout=120):
+    return subprocess.run([sys.executable, "-m", "fedhub", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=timeout)
+
+
+@pytest.mark.parametrize("content, words", [
+    (b"", ["empty", "{}"]),
+    (b"# only a comment\n\n", ["empty"]),
+    (b"- a\n- b\n", ["mapping", "list"]),
+    (b"just a string\n", ["mapping", "str"]),
+    (b"\x7fELF\x02\x01\x01\x00\x00\x00", ["binary"]),
+    (b"run:\n  name: \xff\xfe\n", ["UTF-8"]),
+    (b"protocol: [\n", ["not valid YAML"]),
+], ids=["empty", "comments", "list", "scalar", "binary", "latin1", "broken_yaml"])
+def test_bad_config_files_exit_2_before_any_run_dir(tmp_path, content, words):
+    # Prepare
+    bad = tmp_path / "bad.yaml"
+    bad.write_bytes(content)
+    run_dir = tmp_path / "run"
+    # Execute
+    res = _fedhub("up", str(bad), "--run-dir", str(run_dir), "--no-tui", cwd=tmp_path)
+    # Assert
+    assert res.returncode == 2, res.stderr
+    for w in words:
+        assert w in res.stderr, (w, res.stderr)
+    assert not run_dir.exists() and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("overrides, path, words", [
+    (["replay.capacity=100000000"], "replay.capacity", ["needs about", "GB", "RAM"]),
+    (["dqn.hidden=[65536, 65536, 65536, 65536, 65536, 65536, 65536, 65536]"], "dqn.hidden",
+     ["needs about", "parameters"]),
+    (["dqn.hidden=[70000]"], "dqn.hidden", ["65536"]),
+    (["dqn.hidden=[8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8, 8]"], "dqn.hidden", ["16"]),
+    (["protocol.eval_episodes=1000000"], "protocol.eval_episodes", ["1000000", "≤ 100000"]),
+    (["run.seed=4294967296"], "run.seed", ["4294967296", "≤ 4294967295"]),
+    (["run.seed=-1"], "run.seed", ["-1", "0 ≤ x"]),
+    (["protocol.learn_starts=60000"], "protocol.learn_starts", ["60000", "replay.capacity = 50000"]),
+    (["dqn.local_steps=3"], "dqn.local_steps", ["protocol.local_steps"]),
+    (["runtime.curve_keys=keys"], "runtime.curve_keys", ["tcp"]),
+    (["protocol.ker_estimator=median"], "protocol.ker_estimator", ["'pooled'", "'per_minibatch'"]),
+    (["replay.insert_priority=min"], "replay.insert_priority", ["'max'", "'mean'", "'td'"]),
+])
+def test_absurd_sizes_and_inconsistent_values_are_refused(overrides, path, words):
+    err = _error("", overrides)
+    assert err.path == path, str(err)
+    for w in words:
+        assert w in str(err), (w, str(err))
+
+
+def test_memory_estimate_scales_with_the_sizes_and_passes_the_shipped_configs():
+    # Prepare
+    small = config.loads("", check_env=False)
+    big = config.loads("", ["replay.capacity=100000", "dqn.hidden=[256, 256]"], check_env=False)
+    # Execute
+    e_small = config.estimate_memory(small, obs_dim=20, n_actions=7)
+    e_big = config.estimate_memory(big, obs_dim=20, n_actions=7)
+    # Assert: replay doubles with capacity, the network grows with its widths
+    assert e_big["replay_per_cluster"] == 2 * e_small["replay_per_cluster"]
+    assert e_big["n_params"] == (21 * 256 + 257 * 256 + 257 * 7)
+    assert e_big["total"] > e_small["total"]
+    for path in CONFIGS:  # negative control: what ships is far below the limit
+        assert config.estimate_memory(config.load(path))["total"] < 2**31
+
+
+def test_validate_and_up_exit_2_on_a_memory_refusal(tmp_path):
+    res = _fedhub("up", "smoke", "--set", "replay.capacity=100000000", "--run-dir",
+                  str(tmp_path / "run"), "--no-tui", cwd=tmp_path)
+    assert res.returncode == 2 and "replay.capacity" in res.stderr and "needs about" in res.stderr
+    assert not (tmp_path / "run").exists()
+
+
+# ---- one DQNConfig, typed sections across the process boundary --------------------------------
+
+
+def test_one_dqn_config_with_the_run_fields_filled_in():
+    from fedhub.rl import dqn
+
+    cfg = config.loads("", ["protocol.local_steps=5", "runtime.torch_threads=2",
+                            "protocol.target_sync=3"], check_env=False)
+    assert config.DQNConfig is dqn.DQNConfig and isinstance(cfg.dqn, dqn.DQNConfig)
+    assert (cfg.dqn.local_steps, cfg.dqn.torch_threads, cfg.dqn.target_sync_rounds) == (5, 2, 3)
+    assert "local_steps" not in config.dump(cfg).split("dqn:")[1].split("explore:")[0]
+
+
+def test_sections_round_trip_as_plain_data():
+    # Prepare: what crosses the process boundary is plain data (no models, no tuples)
+    cfg = config.load(CONFIGS[0])
+    wire = config.to_dict(cfg)
+
+    def plain(x):
+        return isinstance(x, (str, int, float, bool, type(None))) or (
+            isinstance(x, list) and all(map(plain, x))) or (
+            isinstance(x, dict) and all(isinstance(k, str) and plain(v) for k, v in x.items()))
+
+    # Execute / Assert
+    assert plain(wire)
+    assert config.section_of(config.Config, wire) == cfg
+    assert config.section_of(config.DQNConfig, wire["dqn"]) == cfg.dqn
+    assert config.section_of(config.Config, cfg) is cfg
+
+
+def test_defaults_are_the_tuned_pd_chem_values():
+    tuned = config.load(ROOT / "configs" / "pd_chem.yaml")
+    default = config.Config()
+    for section in ("topology", "protocol", "replay", "dqn", "explore", "energy"):
+        assert getattr(default, section) == getattr(tuned, section), section
+    assert default.run.rounds == tuned.run.rounds and default.protocol.local_steps == 16
+
+
+def test_every_cross_field_rule_is_documented_in_the_reference():
+    doc = (ROOT / "docs" / "config.md").read_text()
+    rules = config.cross_field_rules()
+    assert len(rules) >= 10
+    for _model, text in rules:
+        assert text in doc
+    for cls in (config.Config, *[f.annotation for f in config.Config.model_fields.values()]):
+        for name, dec in cls.__pydantic_decorators__.model_validators.items():
+            assert dec.func.__doc__, f"{cls.__name__}.{name} has no rule text"
+
+
+# ---- built-in configs, fedhub init, fedhub schema ---------------------------------------------
+
+
+def test_builtin_names_resolve_to_the_shipped_configs(tmp_path):
+    names = config.builtin_configs()
+    assert {"pd_chem", "sd_fire", "smoke"} <= set(names)
+    assert config.load("smoke") == config.load(ROOT / "configs" / "smoke.yaml")
+    with pytest.raises(config.ConfigError, match="built-in: .*smoke"):
+        config.resolve("no_such_config")
+    res = _fedhub("validate", "sd_fire", "-q", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+
+
+def test_init_writes_a_commented_config_that_loads_to_the_defaults(tmp_path):
+    # Execute
+    res = _fedhub("init", "--out", str(tmp_path / "mine.yaml"), cwd=tmp_path)
+    again = _fedhub("init", "--out", str(tmp_path / "mine.yaml"), cwd=tmp_path)
+    named = _fedhub("init", "smoke", cwd=tmp_path)
+    # Assert
+    assert res.returncode == 0, res.stderr
+    text = (tmp_path / "mine.yaml").read_text()
+    assert text.startswith("# yaml-language-server: $schema=")
+    assert "# B: new transitions per cluster per round" in text
+    cfg = config.load(tmp_path / "mine.yaml")
+    assert cfg.model_copy(update={"run": cfg.run.model_copy(update={"name": ""})}) == config.Config()
+    assert again.returncode == 2 and "exists" in again.stderr
+    assert named.returncode == 0 and config.load(tmp_path / "smoke.yaml") == config.load("smoke")
+
+
+def test_schema_command_prints_the_json_schema():
+    import json
+
+    res = _fedhub("schema")
+    assert res.returncode == 0, res.stderr
+    schema = json.loads(res.stdout)
+    assert set(schema["properties"]) == set(config.Config.model_fields)
+    defs = schema["$defs"]
+    assert defs["ProtocolConfig"]["additionalProperties"] is False
+    assert defs["ProtocolConfig"]["properties"]["K"]["minimum"] == 1
+    assert "B:" in defs["ProtocolConfig"]["properties"]["budget"]["description"]
+    assert "local_steps" not in defs["DQNConfig"]["properties"]  # set under protocol, not dqn
+
+
+def test_up_a_builtin_config_from_an_empty_folder_with_a_seed(tmp_path):
+    # Execute: a built-in name, a folder without configs/, the --seed override
+    res = _fedhub("up", "smoke", "--mode", "local", "--rounds", "1", "--seed", "11", "--no-tui",
+                  cwd=tmp_path, timeout=240)
+    # Assert
+    assert res.returncode == 0, res.stderr
+    run_dir = tmp_path / "runs" / "smoke"
+    assert (run_dir / "summary.json").is_file()
+    cfg = config.load(run_dir / "config.yaml")
+    assert cfg.run.seed == 11 and cfg.run.rounds == 1

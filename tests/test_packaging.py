@@ -17,8 +17,8 @@ def _declared_packages() -> list[str]:
 
 
 def test_every_package_folder_is_declared():
-    # Prepare: every folder with an __init__.py under fedhub/ (and actors/ as fedhub.actors)
-    found = {"fedhub.actors"}
+    # Prepare: every folder with an __init__.py under fedhub/ (and actors/, configs/ mapped in)
+    found = {"fedhub.actors", "fedhub.configs"}
     for init in (ROOT / "fedhub").rglob("__init__.py"):
         found.add(".".join(init.parent.relative_to(ROOT).parts))
     # Assert: pyproject lists exactly those, so no subpackage is left out of a wheel

@@ -17,10 +17,12 @@ HELP = "run a training job (EC-HFRL actors as OS processes) from a config"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", nargs="?", help="YAML config file (omit with --resume)")
+    parser.add_argument("config", nargs="?", help="YAML config file or a built-in name (pd_chem, "
+                        "sd_fire, smoke); omit with --resume")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. --set protocol.K=32 (repeatable)")
     parser.add_argument("--rounds", type=int, help="override run.rounds")
+    parser.add_argument("--seed", type=int, help="override run.seed")
     parser.add_argument("--mode", choices=("process", "local"), help="override runtime.mode")
     parser.add_argument("--no-tui", action="store_true",
                         help="print one progress line per round instead of the live monitor")
@@ -71,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.rounds is not None:
         overrides.append(f"run.rounds={args.rounds}")
+    if args.seed is not None:
+        overrides.append(f"run.seed={args.seed}")
     if args.mode is not None:
         overrides.append(f"runtime.mode={args.mode}")
     if args.resume:
@@ -83,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         if not args.config:
             return _fail("give a CONFIG file (or --resume RUN_DIR)")
-        config_path = Path(args.config)
+        config_path = args.config  # a path or a built-in name: config.load resolves it
     try:
         cfg = config.load(config_path, overrides)
     except config.ConfigError as exc:
