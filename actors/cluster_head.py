@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from fedhub.actors.learner import UPDATE_COLUMNS
-from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates
+from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates, RoundPlan
+from fedhub.config import Config, section_of
 from fedhub.runtime import gather
 
 _TAG_SAMPLE = 0x5A
@@ -42,28 +43,28 @@ def split(n: int, parts: int) -> list[int]:
 class ClusterHead:
     """The cluster-head role of cluster `cluster` (state: replay buffer and energy ledger)."""
 
-    def __init__(self, cluster: int, cfg: dict, spec: dict, run_dir: str | None = None):
+    def __init__(self, cluster: int, cfg: Config | dict, spec: dict, run_dir: str | None = None):
         from fedhub import energy
         from fedhub.rl import replay
 
         self.cluster = int(cluster)
-        self.cfg = cfg
+        self.cfg = cfg = section_of(Config, cfg)
         self.spec = spec
         self.run_dir = run_dir
-        p, r = cfg["protocol"], cfg["replay"]
-        self.seed = int(cfg["run"]["seed"])
-        self.K, self.b, self.budget = int(p["K"]), int(p["b"]), int(p["budget"])
+        p, r = cfg.protocol, cfg.replay
+        self.seed = cfg.run.seed
+        self.K, self.b, self.budget = p.K, p.b, p.budget
         meta = {k: np.dtype(v) for k, v in spec["meta"].items()}
         episode = {k: np.dtype(v) for k, v in spec["episode"].items()}
         self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode)
-        self.buffer = replay.make_replay(r["kind"], int(r["capacity"]), self.schema,
-                                         alpha=r["alpha"], beta=r["beta0"], eps=r["eps"])
-        self.ledger = energy.EnergyLedger(1 + self.cluster, int(cfg["topology"]["uavs_per_cluster"]))
+        self.buffer = replay.make_replay(r.kind, r.capacity, self.schema,
+                                         alpha=r.alpha, beta=r.beta0, eps=r.eps)
+        self.ledger = energy.EnergyLedger(1 + self.cluster, cfg.topology.uavs_per_cluster)
         self.energy_model = EnergyModel(cfg)
         self.explorers: list = []
         self.learners: list = []
         self.log_dir = None
-        if run_dir is not None and r.get("log_experience", True):
+        if run_dir is not None and r.log_experience:
             self.log_dir = Path(run_dir) / "replay" / f"c{self.cluster}"
             self.log_dir.mkdir(parents=True, exist_ok=True)
         self.retries: list[dict] = []
@@ -78,23 +79,23 @@ class ClusterHead:
     # ---- one round ---------------------------------------------------------------------------
 
     def _timeout(self) -> float:
-        return float(self.cfg["runtime"]["call_timeout_s"])
+        return self.cfg.runtime.call_timeout_s
 
     def _gather(self, calls, role: str, round_: int):
         def note(i, exc):
             self.retries.append({"round": round_, "cluster": self.cluster, "role": role, "index": i,
                                  "error": type(exc).__name__})
-        return gather(calls, self._timeout(), int(self.cfg["runtime"]["retry_attempts"]), note)
+        return gather(calls, self._timeout(), self.cfg.runtime.retry_attempts, note)
 
-    def _collect(self, plan: dict, theta: dict, eps: float) -> tuple[dict, dict, list[dict]]:
+    def _collect(self, plan: RoundPlan, theta: dict, eps: float) -> tuple[dict, dict, list[dict]]:
         """Exactly B transitions from the explorers, with the UAV id of each row."""
-        t = int(plan["round"])
-        shares = split(plan["budget"], len(self.explorers))
+        t = plan.round
+        shares = split(plan.budget, len(self.explorers))
         calls = [(lambda h=h, n=n: h.collect.remote(t, theta, eps, n))
                  for h, n in zip(self.explorers, shares, strict=True)]
         replies = [Collected.from_wire(r) for r in self._gather(calls, "explorer", t)]
         events, tables, ends = [], [], []
-        per_proc = len(plan["explorers"]) // len(self.explorers)
+        per_proc = len(plan.explorers) // len(self.explorers)
         for j, (rep, n) in enumerate(zip(replies, shares, strict=True)):
             rows = rep.transitions
             got = len(rows["action"]) if rows else 0
@@ -109,7 +110,7 @@ class ClusterHead:
             if got:
                 # The plan names which UAVs explore this round; explorer j's env slots are flown
                 # by plan.explorers[j*per_proc:(j+1)*per_proc], in order (E_fly goes to them).
-                uav_of_slot = np.asarray(plan["explorers"][j * per_proc:(j + 1) * per_proc], np.int64)
+                uav_of_slot = np.asarray(plan.explorers[j * per_proc:(j + 1) * per_proc], np.int64)
                 rows = dict(rows)
                 rows["uav"] = uav_of_slot[rows["slot"] % len(uav_of_slot)]
                 tables.append(rows)
@@ -119,12 +120,13 @@ class ClusterHead:
         return table, ep, events
 
     def run_round(self, plan: dict, theta: dict, target: dict, eps: float, beta: float) -> dict:
-        """One EC-HFRL round of this cluster (plan: `scheduler.ClusterPlan.to_dict()`); returns a
+        """One EC-HFRL round of this cluster (plan: a `RoundPlan` message); returns a
         `ClusterRound` message."""
         from fedhub import metrics
         from fedhub.rl import fedavg
 
-        t = int(plan["round"])
+        plan = RoundPlan.from_wire(plan)
+        t = plan.round
         self.retries = []
         table, ep, events = self._collect(plan, theta, eps)
         used = len(table["action"]) if table else 0
@@ -139,10 +141,10 @@ class ClusterHead:
             uavs, inv = np.unique(table["uav"], return_inverse=True)
             self.ledger.add(t, self.cluster, uavs, "fly", np.bincount(inv, weights=table["energy_fly"]))
 
-        learned = len(self.buffer) >= max(1, int(self.cfg["protocol"]["learn_starts"]))
+        learned = len(self.buffer) >= max(1, self.cfg.protocol.learn_starts)
         model = ucr = td_loss = indices = None
         if learned:
-            learners = list(plan["active_learners"])
+            learners = list(plan.active_learners)
             if len(learners) != self.K or len(set(learners)) != self.K:
                 raise ValueError(f"round {t}: plan has {len(learners)} learners "
                                  f"({len(set(learners))} distinct), K = {self.K}")
@@ -165,26 +167,26 @@ class ClusterHead:
             model = fedavg.fedavg(stacked, names=[f"cluster {self.cluster} UAV {u}" for u in learners])
             ucr, td_loss = float(metrics.ucr(s.indices)), float(np.mean(loss))
             self.energy_model.learning_round(self.ledger, t, self.cluster, learners,
-                                             int(plan["cluster_head"]), theta)
+                                             plan.cluster_head, theta)
         if self.log_dir is not None:
             self._log(t, plan, table, slots, indices)
-        n_uavs = int(self.cfg["topology"]["uavs_per_cluster"])
+        n_uavs = self.cfg.topology.uavs_per_cluster
         uav_energy = (self.ledger.array()[t, self.cluster].sum(-1) if t < self.ledger.shape[0]
                       else np.zeros(n_uavs))
         return ClusterRound(
-            round=t, cluster=self.cluster, cluster_head=int(plan["cluster_head"]),
-            budget=int(plan["budget"]), budget_used=int(used), buffer_size=len(self.buffer),
-            active_learners=[int(u) for u in plan["active_learners"]], learned=bool(learned),
+            round=t, cluster=self.cluster, cluster_head=plan.cluster_head,
+            budget=plan.budget, budget_used=int(used), buffer_size=len(self.buffer),
+            active_learners=list(plan.active_learners), learned=bool(learned),
             ucr=ucr, td_loss=td_loss, model=model,
             energy={k: float(v) for k, v in self.ledger.round_terms(t, self.cluster).items()},
             uav_energy=np.asarray(uav_energy, np.float64), events=events,
             retries=list(self.retries)).to_wire()
 
-    def _log(self, t: int, plan: dict, table: dict, slots: np.ndarray, indices) -> None:
+    def _log(self, t: int, plan: RoundPlan, table: dict, slots: np.ndarray, indices) -> None:
         """Durable experience log: this round's new transitions, their buffer slots and the K
         minibatches' indices (UCR can be recomputed from it)."""
-        arrays = {"slots": slots, "active_learners": np.asarray(plan["active_learners"], np.int64),
-                  "explorers": np.asarray(plan["explorers"], np.int64),
+        arrays = {"slots": slots, "active_learners": np.asarray(plan.active_learners, np.int64),
+                  "explorers": np.asarray(plan.explorers, np.int64),
                   "indices": indices if indices is not None else np.zeros((0, self.b), np.int64)}
         for k, v in (table or {}).items():
             arrays[f"tr/{k}"] = v
@@ -200,16 +202,16 @@ class ClusterHead:
         n = len(self.buffer)
         if n == 0:
             return Diagnosis(self.cluster, int(round_), stage, None, None, 0, 0.0).to_wire()
-        p = self.cfg["protocol"]
-        draws = metrics.n_pool_draws(self.b, int(p["diag_samples"]))
+        p = self.cfg.protocol
+        draws = metrics.n_pool_draws(self.b, p.diag_samples)
         rng = np.random.default_rng([self.seed, self.cluster, int(round_), _TAG_DIAG])
         s = self.buffer.sample(self.b, rng, k=draws)
         data = {c: s.data[c] for c in UPDATE_COLUMNS}
         [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner",
                             int(round_))
-        subset, td_sub = metrics.high_td_subset(s.indices, td, p=float(p["high_td_p"]), return_td=True)
+        subset, td_sub = metrics.high_td_subset(s.indices, td, p=p.high_td_p, return_td=True)
         cols = self.buffer.gather(np.arange(n))
-        kappa_all = np.asarray(envs.key_indicator(self.cfg["env"]["name"], cols, stage), bool)
+        kappa_all = np.asarray(envs.key_indicator(self.cfg.env.name, cols, stage), bool)
         kappa_sub = kappa_all[np.asarray(subset, np.int64)]
         return Diagnosis(self.cluster, int(round_), stage, float(metrics.ker(kappa_sub, kappa_all)),
                          float(metrics.ktc(kappa_sub, td_sub)), int(len(subset)),
@@ -235,14 +237,14 @@ class ClusterHead:
 class EnergyModel:
     """The learning-side energy terms of one cluster round (E_train, E_comm, E_agg), post hoc."""
 
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: Config):
         from fedhub import energy
 
-        e, p = cfg["energy"], cfg["protocol"]
+        e, p = cfg.energy, cfg.protocol
         self.energy = energy
-        self.profiles = energy.load_profiles(e["profiles"])
-        self.b, self.local_steps = int(p["b"]), int(p["local_steps"])
-        self.d_member, self.d_server = float(e["member_to_ch_m"]), float(e["ch_to_server_m"])
+        self.profiles = energy.load_profiles(e.profiles)
+        self.b, self.local_steps = p.b, p.local_steps
+        self.d_member, self.d_server = e.member_to_ch_m, e.ch_to_server_m
 
     def learning_round(self, ledger, t: int, cluster: int, learners: list[int], ch: int,
                        theta: dict) -> None:
