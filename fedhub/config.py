@@ -176,6 +176,15 @@ class RuntimeConfig:
 
 
 @dataclass
+class LoggingConfig:
+    """Experiment tracking backends (fedhub/tracking.py); metrics.jsonl is always written."""
+
+    tensorboard: bool = F(False, "write TensorBoard event files to RUN_DIR/tensorboard/ "
+                          "(needs the fedhub[tensorboard] extra)")
+    mlflow: bool = F(False, "log to an MLflow file store in RUN_DIR/mlruns/ (backend not built yet)")
+
+
+@dataclass
 class Config:
     """A whole fedhub run."""
 
@@ -188,6 +197,7 @@ class Config:
     explore: ExploreConfig = F(doc="ε-greedy exploration schedule", factory=ExploreConfig)
     energy: EnergyConfig = F(doc="energy profiles and distances", factory=EnergyConfig)
     runtime: RuntimeConfig = F(doc="actor runtime", factory=RuntimeConfig)
+    logging: LoggingConfig = F(doc="experiment tracking (TensorBoard)", factory=LoggingConfig)
 
 
 # ---------------------------------------------------------------------------------------------

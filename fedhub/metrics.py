@@ -25,6 +25,8 @@ from scipy import stats
 __all__ = [
     "MIN_POOLED_TRANSITIONS",
     "SUCCESS",
+    "baseline_seed",
+    "eval_seed",
     "Spearman",
     "detect_stage",
     "high_td_subset",
@@ -200,3 +202,20 @@ def detect_stage(
     """The current stage given all test success rates so far ("discovery" before any evaluation)."""
     series = stage_series(success_history, threshold, window, latch)
     return series[-1] if series else STAGES[0]
+
+
+# ----- the test evaluation's episodes -------------------------------------------------------------
+
+EVAL_SEED_TAG = 0xE7
+BASELINE_SEED_TAG = 0xBA
+
+
+def eval_seed(seed: int, round: int) -> int:
+    """Seed of the greedy test evaluation after round `round` (0-based) of a run with master seed
+    `seed`: `envs.evaluate(..., seed=eval_seed(seed, t))` flies the GlobalServer's episodes."""
+    return int(np.random.default_rng([int(seed), EVAL_SEED_TAG, int(round)]).integers(2**31))
+
+
+def baseline_seed(seed: int) -> int:
+    """Seed of the random-policy baseline evaluation, measured once per run."""
+    return int(np.random.default_rng([int(seed), BASELINE_SEED_TAG]).integers(2**31))

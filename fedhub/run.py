@@ -22,7 +22,7 @@ import os
 import shutil
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from fedhub import config as config_mod
@@ -194,13 +194,15 @@ def _init_system(run_dir: Path, cfg: config_mod.Config):
 def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = False,
           stop: StopSignal | threading.Event | None = None, on_round: Callable[[RoundReport], None] | None = None,
           on_dispatch: Callable[[int, object, object], None] | None = None,
-          log: Callable[[str], None] | None = None) -> dict:
+          log: Callable[[str], None] | None = None, trackers: Sequence = ()) -> dict:
     """Run (or resume) the job in `run_dir` (which must exist); returns the summary.
 
     `stop`: a `StopSignal` (or an Event): once set, the round in flight finishes, a checkpoint is
     written and the actors stop; a second request abandons the round.
     `on_round(report)`: called after every completed round (progress lines, tests).
     `on_dispatch(round, system, topology)`: called right after a round was sent (fault injection).
+    `trackers`: `fedhub.tracking` backends (`tracking.from_config`); each gets `log_round(report)`
+    after every round, before `on_round`; the caller closes them.
     """
     from fedhub import runtime as rt
     from fedhub.actors import topology
@@ -283,8 +285,11 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
                     ev = dict(ev)
                     system.emit(ev.pop("kind"), **_finite(ev))
                 completed = t
+                report = RoundReport(t, rounds, res.global_row, res.clusters, res.events)
+                for tracker in trackers:
+                    tracker.log_round(report)
                 if on_round is not None:
-                    on_round(RoundReport(t, rounds, res.global_row, res.clusters, res.events))
+                    on_round(report)
                 if (t + 1) % cfg.run.checkpoint_every == 0 or t == rounds - 1:
                     checkpoint(t)
             if stop.is_set() and completed < rounds - 1:

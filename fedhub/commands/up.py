@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-tui", action="store_true",
                         help="print one progress line per round instead of the live monitor")
     parser.add_argument("--run-dir", help="run directory (default: <run.runs_root>/<run.name>)")
+    parser.add_argument("--tensorboard", action="store_true",
+                        help="write TensorBoard event files to RUN_DIR/tensorboard (logging.tensorboard)")
     parser.add_argument("--resume", metavar="RUN_DIR",
                         help="continue a run from its last checkpoint (its config.yaml is used)")
 
@@ -73,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
         overrides.append(f"run.rounds={args.rounds}")
     if args.mode is not None:
         overrides.append(f"runtime.mode={args.mode}")
+    if args.tensorboard:
+        overrides.append("logging.tensorboard=true")
     if args.resume:
         if args.config or args.run_dir:
             return _fail("--resume RUN_DIR takes no CONFIG or --run-dir (the run dir has its config)")
@@ -88,6 +92,11 @@ def run(args: argparse.Namespace) -> int:
         cfg = config.load(config_path, overrides)
     except config.ConfigError as exc:
         return _fail(f"invalid config {config_path}: {exc}")
+    from fedhub import tracking
+    try:
+        tracking.check(cfg)
+    except tracking.TrackingError as exc:
+        return _fail(str(exc))
 
     from fedhub import run as run_mod
 
@@ -121,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         elif not use_tui:
             print(f"fedhub up: {msg}", file=sys.stderr, flush=True)
 
+    trackers = tracking.from_config(cfg, run_dir)
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     print(f"fedhub up: run dir {run_dir} ({cfg.runtime.mode} mode, {cfg.run.rounds} rounds)",
           flush=True)
@@ -130,12 +140,13 @@ def run(args: argparse.Namespace) -> int:
                 live["session"] = session
                 stop.events.append(session.stop_requested)
                 summary = run_mod.train(cfg, run_dir, resume=bool(args.resume), stop=stop,
-                                        log=getattr(session, "log", None))
+                                        log=getattr(session, "log", None), trackers=trackers)
         else:
             summary = run_mod.train(
                 cfg, run_dir, resume=bool(args.resume), stop=stop,
                 on_round=lambda rep: print(progress_line(rep), flush=True),
-                log=lambda msg: print(f"fedhub up: {msg}", file=sys.stderr, flush=True))
+                log=lambda msg: print(f"fedhub up: {msg}", file=sys.stderr, flush=True),
+                trackers=trackers)
     except Exception as exc:  # the job failed: the run dir says why, and it can be resumed
         print(f"fedhub up: run failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         print(f"fedhub up: the last checkpoint is kept; continue with: fedhub up --resume {run_dir}",
@@ -144,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        for tracker in trackers:
+            tracker.close()
     sr, best, base = (summary.get(k) for k in ("final_success_rate", "best_success_rate",
                                                 "random_baseline"))
 
