@@ -2,13 +2,15 @@
 
 The env comes from the config (`env.name`, `env.params`), or from `--env NAME`; `--set k=v`
 sets an env parameter (`--set env.params.k=v` also works, and other `a.b=c` keys go to the
-config). `--policy` is `heuristic`, `random` or a checkpoint (.npz of Params).
+config). `--policy` is `heuristic`, `random` or a trained policy: a run dir (its latest
+checkpoint), a checkpoint dir, its global.npz, an exported policy.pt or a .npz of Params, all read
+by `fedhub.policy_io`. Without a config or --env, a trained policy's own world and env params are
+used.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 HELP = "render one episode (hazard field, goal or fire front, trajectories) to a PNG"
@@ -21,7 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="env parameter (e.g. --set wind_speed_mps=[4,4]) or config key path (repeatable)")
     parser.add_argument("--policy", default="heuristic",
-                        help="heuristic | random | path to a checkpoint .npz of Params (default: heuristic)")
+                        help="heuristic | random | RUN_DIR | checkpoint dir | policy.pt | .npz of "
+                        "Params (default: heuristic)")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
     parser.add_argument("--n-uavs", type=int, default=4, help="UAVs in the episode (default 4)")
 
@@ -32,8 +35,9 @@ def _parse_value(raw: str):
     return yaml.safe_load(raw) if raw.strip() else ""
 
 
-def _resolve(args) -> tuple[str, dict]:
-    """(env name, env params) from config file, --env and --set."""
+def _resolve(args, trained=None) -> tuple[str, dict]:
+    """(env name, env params) from config file, --env and --set; a trained policy's world when
+    neither a config nor --env names one."""
     import yaml
 
     short, cfg_over = {}, []
@@ -49,6 +53,8 @@ def _resolve(args) -> tuple[str, dict]:
         else:
             short[key] = _parse_value(raw)
     name, params = "pd_chem", {}
+    if trained is not None and trained.world is not None and args.config is None and args.env is None:
+        name, params = trained.world, trained.env_params
     if args.config is not None:
         try:
             from fedhub import config
@@ -74,21 +80,24 @@ def _resolve(args) -> tuple[str, dict]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fedhub import envs
+    from fedhub import envs, policy_io
     from fedhub.envs.render import render_episode
 
+    trained = None
     try:
-        name, params = _resolve(args)
+        if args.policy not in ("heuristic", "random"):
+            trained = policy_io.load_policy(args.policy)
+        name, params = _resolve(args, trained)
         envs.make_params(name, **params)
-        if args.policy not in ("heuristic", "random") and not os.path.exists(args.policy):
-            raise ValueError(f"--policy {args.policy!r}: not 'heuristic', 'random' or an existing .npz")
-    except (ValueError, TypeError, OSError) as exc:
+        if trained is not None:
+            trained.check_world(name)
+    except (ValueError, TypeError, OSError) as exc:  # PolicyError is a ValueError
         print(f"fedhub render: {exc}", file=sys.stderr)
         return 2
     try:
-        res = render_episode(name, args.out, policy=args.policy, seed=args.seed,
-                             n_uavs=args.n_uavs, **params)
-    except ValueError as exc:  # e.g. a checkpoint of the wrong shape
+        res = render_episode(name, args.out, policy=trained.act if trained else args.policy,
+                             seed=args.seed, n_uavs=args.n_uavs, **params)
+    except ValueError as exc:
         print(f"fedhub render: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}: {name}, policy {args.policy}, {res['steps']} steps, "

@@ -22,38 +22,20 @@ OUTCOME_STYLE = {
 }
 
 
-def load_checkpoint_policy(path: str):
-    """A greedy policy from a .npz of Params (`l{i}.weight` [out, in], `l{i}.bias`), numpy forward."""
-    with np.load(path) as z:
-        params = {k: np.asarray(z[k], dtype=np.float32) for k in z.files}
-    n = sum(1 for k in params if k.endswith(".weight"))
-    expected = {f"l{i}.{part}" for i in range(n) for part in ("weight", "bias")}
-    if n == 0 or set(params) != expected:
-        raise ValueError(f"{path}: keys {sorted(params)} are not l0..l{n - 1}.weight/.bias")
+def rollout(name: str, policy="heuristic", seed: int = 0, n_uavs: int = 4, **overrides) -> dict:
+    """Run one episode (one instance, no auto-reset) and record positions, hazard and outcomes.
 
-    def act(obs: np.ndarray) -> np.ndarray:
-        h = np.asarray(obs, dtype=np.float32)
-        for i in range(n):
-            h = h @ params[f"l{i}.weight"].T + params[f"l{i}.bias"]
-            if i < n - 1:
-                h = np.maximum(h, 0.0)
-        return h.argmax(1).astype(np.int64)
-
-    return act, params
-
-
-def rollout(name: str, policy: str = "heuristic", seed: int = 0, n_uavs: int = 4, **overrides) -> dict:
-    """Run one episode (one instance, no auto-reset) and record positions, hazard and outcomes."""
+    `policy`: "heuristic", "random" or a callable `obs [n, obs_dim] -> actions` (e.g. a trained
+    policy from `fedhub.policy_io.load_policy`)."""
     vec = envs.make_vec(name, 1, n_uavs, seed, auto_reset=False, **overrides)
     if policy == "random":
         act = envs.random_policy(vec, np.random.default_rng([seed, 7]))
     elif policy == "heuristic":
         act = envs.heuristic_policy(vec)
+    elif callable(policy):
+        act = policy
     else:
-        act, params = load_checkpoint_policy(policy)
-        d_in = params["l0.weight"].shape[1]
-        if d_in != vec.obs_dim:
-            raise ValueError(f"checkpoint {policy} expects obs_dim {d_in}, {name} has {vec.obs_dim}")
+        raise ValueError(f"policy {policy!r}: not 'heuristic', 'random' or a callable")
     obs = vec.reset(seed=seed)
     start = {"goal": vec.goal.copy()}
     if name == "sd_fire":
@@ -66,10 +48,11 @@ def rollout(name: str, policy: str = "heuristic", seed: int = 0, n_uavs: int = 4
         zs.append(res.info["exposure"].astype(np.float64))
         running.append(res.active.copy())
     return {"vec": vec, "path": np.stack(path), "z": np.stack(zs), "active": np.stack(running),
-            "outcome": vec.outcome.copy(), "start": start, "policy": policy}
+            "outcome": vec.outcome.copy(), "start": start,
+            "policy": policy if isinstance(policy, str) else "trained"}
 
 
-def render_episode(name: str, out: str, policy: str = "heuristic", seed: int = 0, n_uavs: int = 4,
+def render_episode(name: str, out: str, policy="heuristic", seed: int = 0, n_uavs: int = 4,
                    **overrides) -> dict:
     """Render one episode to `out` (PNG); returns {"outcomes": [...], "steps": int}."""
     import matplotlib
@@ -136,7 +119,7 @@ def render_episode(name: str, out: str, policy: str = "heuristic", seed: int = 0
             ax.plot([], [], marker=m, color=c, mec="black", ls="none", label=lab)
     fig.colorbar(sc, ax=ax2, fraction=0.046, pad=0.02, label="hazard Z met")
     ax.set(xlim=lim[0], ylim=lim[1], xlabel="x (m)", ylabel="y (m)",
-           title=f"{name}: one episode, {ep['policy'] if len(ep['policy']) < 30 else 'checkpoint'} policy, seed {seed}")
+           title=f"{name}: one episode, {ep['policy']} policy, seed {seed}")
     ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
     ax2.set(xlabel="step", ylabel="altitude (m)", ylim=(0, size[2]), title="altitude and hazard met")
     fig.tight_layout()

@@ -1,0 +1,80 @@
+"""`fedhub eval RUN_DIR|policy.pt [--episodes N] [--world W] [--seed S] [--json]`.
+
+Flies the greedy policy, the random policy and the hazard-blind heuristic on the same episodes
+(`fedhub.envs.evaluate`) and prints their success and failure rates. Without options the
+episodes are the run's own test evaluation of that checkpoint, so the policy's success equals
+the run's figure. `--json` prints one JSON object: the policy's rates at the top level
+(`success_rate`, ...), then `random`, `heuristic` and `policy` with the same keys.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+HELP = "evaluate a trained policy against random and the heuristic on the same episodes"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("source", metavar="RUN_DIR|POLICY",
+                        help="run dir, checkpoint dir, global.npz or an exported policy.pt")
+    parser.add_argument("--round", type=int, default=None, metavar="N",
+                        help="with a run dir: the checkpoint after round N (1-based; default latest)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="episodes (default: the run's protocol.eval_episodes)")
+    parser.add_argument("--uavs", type=int, default=None,
+                        help="UAVs per episode (default: the run's protocol.eval_uavs)")
+    parser.add_argument("--world", default=None, help="env name (default: the policy's world)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="episode seed (default: the seed of the run's own evaluation)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="env parameter, e.g. --set wind_speed_mps=[6,6] (repeatable)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _parse_sets(items: list[str]) -> dict:
+    import yaml
+
+    out = {}
+    for text in items:
+        if "=" not in text:
+            raise ValueError(f"--set {text!r} is not of the form key=value")
+        key, raw = text.split("=", 1)
+        key = key.strip().removeprefix("env.params.")
+        out[key] = yaml.safe_load(raw) if raw.strip() else ""
+    return out
+
+
+def format_table(res: dict) -> str:
+    """The three policies side by side, one row per rate."""
+    rows = [("", "policy", "random", "heuristic")]
+    for key in ("success_rate", "hazard_failure_rate", "collision_rate", "out_of_bounds_rate",
+                "timeout_rate"):
+        rows.append((key.removesuffix("_rate").replace("_", " "),
+                     *(f"{res[w][key]:.1%}" for w in ("policy", "random", "heuristic"))))
+    rows.append(("mean return", *(f"{res[w]['mean_return']:.2f}" for w in ("policy", "random", "heuristic"))))
+    w0 = max(len(r[0]) for r in rows)
+    lines = [f"{r[0]:<{w0}}  " + "  ".join(f"{c:>9}" for c in r[1:]) for r in rows]
+    head = (f"{res['world']}: {res['episodes']} episodes x {res['uavs']} UAVs "
+            f"({res['n_uav_episodes']} UAV-episodes), seed {res['seed']}")
+    if res.get("run_success_rate") is not None:
+        head += f"; the run measured {res['run_success_rate']:.1%} on these episodes"
+    return "\n".join([head, *lines])
+
+
+def run(args: argparse.Namespace) -> int:
+    from fedhub import policy_io
+
+    try:
+        pol = policy_io.load_policy(args.source, round=args.round)
+        res = policy_io.evaluate(pol, episodes=args.episodes, seed=args.seed, uavs=args.uavs,
+                                 world=args.world, **_parse_sets(args.overrides))
+    except (policy_io.PolicyError, ValueError, TypeError, OSError) as exc:
+        print(f"fedhub eval: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(format_table(res))
+    return 0

@@ -1,0 +1,352 @@
+"""Trained policies in and out: the one loader behind `fedhub export|eval|render` and
+`fedhub.load_policy`.
+
+Sources `load_policy` accepts:
+
+- a run dir (has `config.yaml`): its latest checkpoint, or the one after round `round`;
+- a checkpoint dir `checkpoints/round-<t>/` or its `global.npz` (θ is the `theta/…` arrays);
+- an exported `policy.pt` (a torch `state_dict` of `fedhub.rl.dqn.QNet`, read with
+  `torch.load(..., weights_only=True)`) with its `policy.json` sidecar beside it;
+- a plain `.npz` of Params (`l{i}.weight`, `l{i}.bias`), world unknown.
+
+Round numbers given by people (`--round N`, `round=N`) are 1-based, "after N rounds", as the
+monitor and progress lines count; checkpoint folders are 0-based: `round=N` is
+`checkpoints/round-<N-1>`. The sidecar's `round` is the folder's (0-based) index.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fedhub.rl import policy as rl_policy
+
+FORMAT = "fedhub.policy/1"
+
+Params = dict[str, np.ndarray]
+
+
+class PolicyError(ValueError):
+    """A policy source that cannot be loaded or used as asked; the message says why."""
+
+
+class Policy:
+    """A greedy policy of a trained Q-network (numpy forward, no torch needed to act).
+
+    `policy(obs)` takes what the env gives: a PettingZoo obs dict {agent: obs} -> {agent: action},
+    one observation [obs_dim] -> int, or the batched API's [n, obs_dim] -> int64 [n].
+    `meta` is the sidecar (architecture, spaces, world, env params, config hash, round).
+    """
+
+    def __init__(self, params: Params, meta: dict[str, Any]):
+        self.params = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in params.items()}
+        try:
+            n = rl_policy.n_layers(self.params)
+        except KeyError as exc:
+            raise PolicyError(str(exc.args[0])) from None
+        self.layer_sizes = [int(self.params["l0.weight"].shape[1])] + [
+            int(self.params[f"l{i}.weight"].shape[0]) for i in range(n)]
+        self.meta = dict(meta)
+
+    obs_dim = property(lambda self: self.layer_sizes[0], doc="observation length the network takes")
+    n_actions = property(lambda self: self.layer_sizes[-1], doc="number of discrete actions")
+    world = property(lambda self: self.meta.get("world"), doc="env name it was trained in, or None")
+    env_params = property(lambda self: dict(self.meta.get("env_params") or {}),
+                          doc="env parameter overrides of the training run")
+
+    def __repr__(self) -> str:
+        return (f"Policy(world={self.world!r}, layers={self.layer_sizes}, "
+                f"round={self.meta.get('round')!r}, source={self.meta.get('source')!r})")
+
+    def q_values(self, obs) -> np.ndarray:
+        """Q(s, ·) for [..., obs_dim] -> float32 [..., n_actions]."""
+        return rl_policy.q_values(self.params, self._check(np.asarray(obs, dtype=np.float32)))
+
+    def act(self, obs) -> np.ndarray:
+        """Greedy actions for [..., obs_dim] -> int64 [...]."""
+        return rl_policy.greedy(self.params, self._check(np.asarray(obs, dtype=np.float32)))
+
+    def __call__(self, obs):
+        if isinstance(obs, dict):  # PettingZoo ParallelEnv: {agent: obs}
+            if not obs:
+                return {}
+            agents = list(obs)
+            actions = self.act(np.stack([np.asarray(obs[a], dtype=np.float32) for a in agents]))
+            return {a: int(x) for a, x in zip(agents, actions, strict=True)}
+        actions = self.act(obs)
+        return int(actions) if actions.ndim == 0 else actions
+
+    def _check(self, obs: np.ndarray) -> np.ndarray:
+        if obs.shape[-1:] != (self.obs_dim,):
+            raise PolicyError(f"observation shape {obs.shape}: this policy takes [..., {self.obs_dim}]"
+                              + (f" ({self.world})" if self.world else ""))
+        return obs
+
+    def check_world(self, name: str) -> None:
+        """Raise PolicyError unless the network fits world `name`'s spaces."""
+        from fedhub import envs
+
+        vec = envs.make_vec(name, 1, 1, 0)
+        if (vec.obs_dim, vec.n_actions) != (self.obs_dim, self.n_actions):
+            raise PolicyError(f"policy takes obs_dim {self.obs_dim} with {self.n_actions} actions; "
+                              f"{name} has obs_dim {vec.obs_dim} with {vec.n_actions} actions")
+
+    def make_env(self, n_uavs: int = 4, seed: int | None = None, **overrides):
+        """The PettingZoo env of the training world and its env params (plus `overrides`)."""
+        from fedhub import envs
+
+        if self.world is None:
+            raise PolicyError("this policy does not say its world; use fedhub.envs.make(NAME, ...)")
+        return envs.make(self.world, n_uavs=n_uavs, seed=seed, **{**self.env_params, **overrides})
+
+    def make_vec(self, n_envs: int = 1, n_uavs: int = 4, seed: int | None = None, **overrides):
+        """The batched env of the training world (see `make_env`)."""
+        from fedhub import envs
+
+        if self.world is None:
+            raise PolicyError("this policy does not say its world; use fedhub.envs.make_vec(NAME, ...)")
+        return envs.make_vec(self.world, n_envs, n_uavs, seed, **{**self.env_params, **overrides})
+
+    def state_dict(self) -> dict:
+        """θ as a torch `state_dict` of `fedhub.rl.dqn.QNet(layer_sizes)`."""
+        import torch
+
+        return {k: torch.from_numpy(v.copy()) for k, v in self.params.items()}
+
+    def to_torch(self):
+        """A `fedhub.rl.dqn.QNet` module holding θ (eval mode)."""
+        from fedhub.rl import dqn
+
+        net = dqn.QNet(self.layer_sizes)
+        net.load_state_dict(self.state_dict())
+        return net.eval()
+
+
+# ---------------------------------------------------------------------------------------------
+# Finding checkpoints
+# ---------------------------------------------------------------------------------------------
+
+
+def is_run_dir(path: str | os.PathLike) -> bool:
+    return (Path(path) / "config.yaml").is_file()
+
+
+def checkpoint_dir(run_dir: str | os.PathLike, round: int | None = None) -> Path:
+    """The checkpoint folder of a run: the latest, or the one after `round` rounds (1-based)."""
+    run_dir = Path(run_dir)
+    root = run_dir / "checkpoints"
+    kept = sorted(p for p in root.glob("round-*") if (p / "global.npz").is_file())
+    if round is None:
+        latest = root / "latest.json"
+        if latest.is_file():
+            d = root / json.loads(latest.read_text())["dir"]
+            if (d / "global.npz").is_file():
+                return d
+        if kept:
+            return kept[-1]
+        raise PolicyError(f"{run_dir} has no checkpoint yet (checkpoints/round-*/global.npz)")
+    want = root / f"round-{int(round) - 1:06d}"
+    if not (want / "global.npz").is_file():
+        have = ", ".join(str(int(p.name[6:]) + 1) for p in kept) or "none"
+        raise PolicyError(f"{run_dir}: no checkpoint after round {round} (kept: {have}; "
+                          f"a run keeps its last few, every run.checkpoint_every rounds)")
+    return want
+
+
+def config_hash(run_dir: str | os.PathLike) -> str:
+    """sha256 of a run's resolved config.yaml, canonicalised (key order and layout ignored)."""
+    import yaml
+
+    data = yaml.safe_load((Path(run_dir) / "config.yaml").read_text()) or {}
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
+    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
+
+
+def _read_theta(npz: Path) -> Params:
+    with np.load(npz, allow_pickle=False) as z:
+        theta = {k[len("theta/"):]: z[k] for k in z.files if k.startswith("theta/")}
+        if not theta:  # a plain .npz of Params
+            theta = {k: z[k] for k in z.files}
+    return theta
+
+
+def _checkpoint_meta(run_dir: Path, ckpt: Path, params: Params) -> dict:
+    """The sidecar for a run's checkpoint: where it comes from and how the run evaluated it."""
+    import yaml
+
+    from fedhub import envs, metrics
+
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text()) or {}
+    env, run, proto = cfg.get("env", {}), cfg.get("run", {}), cfg.get("protocol", {})
+    t = int(ckpt.name[len("round-"):])
+    success = None
+    state = ckpt / "global.json"
+    if state.is_file():
+        for r, sr in json.loads(state.read_text()).get("evals", []):
+            if int(r) == t:
+                success = float(sr)
+    sizes = [int(params["l0.weight"].shape[1])] + [
+        int(params[f"l{i}.weight"].shape[0]) for i in range(rl_policy.n_layers(params))]
+    seed = int(run.get("seed", 0))
+    return {
+        "format": FORMAT,
+        "architecture": {"class": "fedhub.rl.dqn.QNet", "layer_sizes": sizes, "activation": "relu",
+                         "output": "Q-values; the policy is greedy (argmax)"},
+        "observation_space": {"type": "Box", "shape": [sizes[0]], "dtype": "float32"},
+        "action_space": {"type": "Discrete", "n": sizes[-1],
+                         "names": list(envs.ACTION_NAMES[: sizes[-1]])
+                         + (["brake"] if sizes[-1] > len(envs.ACTION_NAMES) else [])},
+        "world": env.get("name"),
+        "env_params": env.get("params") or {},
+        "config_hash": config_hash(run_dir),
+        "run": run.get("name"),
+        "seed": seed,
+        "round": t,
+        "rounds_completed": t + 1,
+        # The GlobalServer's test evaluation of this θ: `fedhub eval` flies these episodes by default.
+        "evaluation": {"episodes": int(proto.get("eval_episodes", 8)),
+                       "uavs": int(proto.get("eval_uavs", 8)),
+                       "seed": metrics.eval_seed(seed, t), "success_rate": success},
+        "source": str(ckpt),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading and exporting
+# ---------------------------------------------------------------------------------------------
+
+
+def load_policy(path: str | os.PathLike, round: int | None = None) -> Policy:
+    """A greedy `Policy` from a run dir, checkpoint dir, global.npz, exported policy.pt or a
+    plain .npz of Params; `round` (1-based) picks a run's checkpoint."""
+    p = Path(path)
+    if not p.exists():
+        raise PolicyError(f"{p}: no such file or directory")
+    if round is not None and not is_run_dir(p):
+        raise PolicyError(f"{p}: round= / --round applies to a run dir only")
+    if p.is_dir():
+        if is_run_dir(p):
+            ckpt = checkpoint_dir(p, round)
+        elif (p / "global.npz").is_file():
+            ckpt = p
+        else:
+            raise PolicyError(f"{p} is neither a run dir (config.yaml) nor a checkpoint dir "
+                              "(global.npz)")
+        return _from_checkpoint(ckpt)
+    if p.suffix == ".npz":
+        if p.name == "global.npz":
+            return _from_checkpoint(p.parent)
+        try:
+            params = _read_theta(p)
+        except (OSError, ValueError) as exc:
+            raise PolicyError(f"{p}: not a readable .npz: {exc}") from None
+        return Policy(params, {"source": str(p)})
+    return _from_export(p)
+
+
+def _from_checkpoint(ckpt: Path) -> Policy:
+    params = _read_theta(ckpt / "global.npz")
+    run_dir = ckpt.parent.parent
+    if not is_run_dir(run_dir):
+        return Policy(params, {"source": str(ckpt), "round": int(ckpt.name[6:]) if
+                               ckpt.name.startswith("round-") else None})
+    try:
+        return Policy(params, _checkpoint_meta(run_dir, ckpt, params))
+    except KeyError as exc:
+        raise PolicyError(f"{ckpt}: {exc.args[0]}") from None
+
+
+def sidecar_path(pt: str | os.PathLike) -> Path:
+    """`policy.pt` -> `policy.json`."""
+    return Path(pt).with_suffix(".json")
+
+
+def _from_export(pt: Path) -> Policy:
+    import torch
+
+    try:
+        state = torch.load(pt, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a file that is not a state_dict
+        raise PolicyError(f"{pt}: not a torch state_dict loadable with weights_only=True "
+                          f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise PolicyError(f"{pt}: expected a state_dict (name -> tensor)")
+    params = {k: v.detach().cpu().numpy() for k, v in state.items()}
+    side = sidecar_path(pt)
+    meta = json.loads(side.read_text()) if side.is_file() else {}
+    meta["source"] = str(pt)
+    pol = Policy(params, meta)
+    arch = meta.get("architecture", {}).get("layer_sizes")
+    if arch is not None and list(arch) != pol.layer_sizes:
+        raise PolicyError(f"{pt}: layer sizes {pol.layer_sizes} differ from the sidecar's {arch}")
+    return pol
+
+
+def export(source: str | os.PathLike, out: str | os.PathLike, round: int | None = None) -> dict:
+    """Write θ of `source` (see `load_policy`) as a torch state_dict to `out` and the sidecar
+    next to it (`out` with .json); returns the sidecar."""
+    import torch
+
+    pol = load_policy(source, round)
+    out = Path(out)
+    if out.suffix == ".json":
+        raise PolicyError(f"--out {out}: the .json name is the sidecar's; give e.g. policy.pt")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {k: v for k, v in pol.meta.items() if k != "source"}
+    meta.setdefault("format", FORMAT)
+    meta.setdefault("architecture", {"class": "fedhub.rl.dqn.QNet", "layer_sizes": pol.layer_sizes,
+                                     "activation": "relu"})
+    meta["exported_from"] = pol.meta.get("source")
+    tmp = out.with_name(out.name + ".tmp")
+    torch.save(pol.state_dict(), tmp)
+    os.replace(tmp, out)
+    side = sidecar_path(out)
+    tmp = side.with_name(side.name + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2) + "\n")
+    os.replace(tmp, side)
+    return meta
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation against the reference policies
+# ---------------------------------------------------------------------------------------------
+
+RATES = ("success_rate", "hazard_failure_rate", "collision_rate", "out_of_bounds_rate",
+         "timeout_rate")
+
+
+def evaluate(pol: Policy, episodes: int | None = None, seed: int | None = None,
+             uavs: int | None = None, world: str | None = None, **overrides) -> dict:
+    """The policy, random and the heuristic on the same episodes (`fedhub.envs.evaluate`).
+
+    Defaults are the run's own test evaluation of this checkpoint (episodes, UAVs, seed from the
+    sidecar), so the policy's `success_rate` equals the run's. Another `world` uses that world's
+    defaults plus `overrides`; the network must fit its spaces.
+    """
+    from fedhub import envs
+
+    ev = pol.meta.get("evaluation") or {}
+    name = world or pol.world
+    if name is None:
+        raise PolicyError("this policy does not say its world: give --world")
+    pol.check_world(name)
+    params = {**(pol.env_params if name == pol.world else {}), **overrides}
+    episodes = int(episodes if episodes is not None else ev.get("episodes", 100))
+    uavs = int(uavs if uavs is not None else ev.get("uavs", 4))
+    seed = int(seed if seed is not None else ev.get("seed", 0))
+    if episodes < 1 or uavs < 1:
+        raise PolicyError(f"episodes and uavs must be ≥ 1, got {episodes} and {uavs}")
+    results = {who: envs.evaluate(name, fn, episodes, seed, uavs, **params)
+               for who, fn in (("policy", pol.act), ("random", "random"), ("heuristic", "heuristic"))}
+    # The run's own figure applies only to exactly the episodes it flew.
+    same = (name == pol.world and not overrides
+            and (episodes, uavs, seed) == (ev.get("episodes"), ev.get("uavs"), ev.get("seed")))
+    return {**results["policy"], "world": name, "env_params": params, "episodes": episodes,
+            "uavs": uavs, "seed": seed, "round": pol.meta.get("round"),
+            "run_success_rate": ev.get("success_rate") if same else None,
+            "source": pol.meta.get("source"), **results}
