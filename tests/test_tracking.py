@@ -1,0 +1,114 @@
+"""Experiment tracking: `fedhub up --tensorboard` writes event files that TensorBoard's own reader
+reads back with the documented tags, one step per round; a missing package or an unknown backend
+exits 2 before any run dir exists."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from fedhub import cli, config, run, tracking
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"  # 6 rounds, eval and diagnostics every 3, 2 clusters
+
+
+def _global_rows(run_dir: Path) -> list[dict]:
+    rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in rows if r["kind"] == "global"]
+
+
+def test_tensorboard_event_files_read_back(tmp_path, capsys):
+    # Prepare
+    run_dir = tmp_path / "run"
+    # Execute
+    rc = cli.main(["up", str(SMOKE), "--mode", "local", "--no-tui", "--tensorboard",
+                   "--run-dir", str(run_dir)])
+    # Assert
+    assert rc == 0, capsys.readouterr().err
+    acc = EventAccumulator(str(run_dir / "tensorboard"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    every_round = {"charts/ucr", "charts/ucr/cluster_0", "charts/ucr/cluster_1", "charts/epsilon",
+                   "charts/budget_used", "charts/round_time_s", "charts/random_baseline",
+                   "losses/td_loss", "losses/td_loss/cluster_0", "losses/td_loss/cluster_1",
+                   *(f"energy/{t}_j" for t in ("fly", "train", "comm", "agg", "total")),
+                   "energy/cumulative_total_j"}
+    eval_rounds = {"charts/success_rate", "charts/ker", "charts/ktc"}
+    assert every_round | eval_rounds <= tags
+    for tag in every_round:
+        assert [e.step for e in acc.Scalars(tag)] == [1, 2, 3, 4, 5, 6], tag
+    for tag in eval_rounds:  # success only where the run evaluated (rounds 3 and 6), never a fake 0
+        assert [e.step for e in acc.Scalars(tag)] == [3, 6], tag
+    rows = _global_rows(run_dir)
+    assert [e.value for e in acc.Scalars("charts/success_rate")] == pytest.approx(
+        [r["success_rate"] for r in rows if r["success_rate"] is not None])
+    assert acc.Scalars("energy/cumulative_total_j")[-1].value == pytest.approx(
+        rows[-1]["energy_total"]["total"], rel=1e-6)
+    hp = acc.PluginTagToContent("hparams")
+    assert "_hparams_/session_start_info" in hp and "_hparams_/experiment" in hp
+    assert b"protocol.K" in hp["_hparams_/session_start_info"]
+
+
+def test_tensorboard_off_by_default_writes_nothing(tmp_path):
+    run_dir = tmp_path / "run"
+    assert cli.main(["up", str(SMOKE), "--mode", "local", "--no-tui", "--rounds", "1",
+                     "--run-dir", str(run_dir)]) == 0
+    assert (run_dir / "summary.json").is_file()
+    assert not (run_dir / "tensorboard").exists()
+
+
+def test_missing_tensorboard_package_exits_2_before_the_run_dir(tmp_path, monkeypatch, capsys):
+    # Prepare: make `import torch.utils.tensorboard` fail as it does without the package.
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)
+    run_dir = tmp_path / "run"
+    # Execute
+    rc = cli.main(["up", str(SMOKE), "--mode", "local", "--no-tui", "--tensorboard",
+                   "--run-dir", str(run_dir)])
+    # Assert
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "pip install 'fedhub[tensorboard]'" in err
+    assert not run_dir.exists()
+
+
+def test_mlflow_switch_is_refused_with_the_available_backends(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    rc = cli.main(["up", str(SMOKE), "--mode", "local", "--no-tui", "--set", "logging.mlflow=true",
+                   "--run-dir", str(run_dir)])
+    assert rc == 2
+    assert "logging.mlflow" in capsys.readouterr().err
+    assert not run_dir.exists()
+
+
+def test_round_scalars_leave_missing_values_out():
+    rep = run.RoundReport(
+        round=0, rounds_total=1,
+        global_row={"success_rate": None, "ker": None, "ktc": float("nan"), "epsilon": 0.5,
+                    "random_baseline": 0.0, "round_time_s": 0.1, "energy_total": {"total": 30.0}},
+        cluster_rows=[{"cluster": 0, "ucr": 0.5, "td_loss": None, "budget_used": 8,
+                       "energy": {"fly": 10.0, "total": 10.0}},
+                      {"cluster": 1, "ucr": 1.0, "td_loss": 0.2, "budget_used": 8,
+                       "energy": {"fly": 20.0, "total": 20.0}}],
+        events=[])
+    s = tracking.round_scalars(rep)
+    assert "charts/success_rate" not in s and "charts/ker" not in s and "charts/ktc" not in s
+    assert "losses/td_loss/cluster_0" not in s
+    assert s["charts/ucr"] == pytest.approx(0.75)
+    assert s["losses/td_loss"] == pytest.approx(0.2)  # the mean over clusters that learned
+    assert s["energy/fly_j"] == 30.0 and s["energy/train_j"] == 0.0
+    assert s["charts/budget_used"] == 16
+
+
+def test_from_config_builds_enabled_backends_only(tmp_path):
+    off = config.load(SMOKE)
+    on = config.load(SMOKE, ["logging.tensorboard=true"])
+    assert tracking.from_config(off, tmp_path) == []
+    (tb,) = tracking.from_config(on, tmp_path)
+    assert isinstance(tb, tracking.TensorBoardTracker)
+    tb.close()
+    assert not (tmp_path / "tensorboard").exists()  # nothing written before the first round
