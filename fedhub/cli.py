@@ -13,7 +13,8 @@ import sys
 from fedhub import __version__
 
 # Order is the order shown by `fedhub --help`.
-COMMANDS = ("up", "monitor", "ps", "init", "validate", "schema", "plot", "render", "keys")
+COMMANDS = ("up", "monitor", "ps", "init", "validate", "schema", "plot", "render", "export", "eval",
+            "keys")
 
 
 def _load(name: str):
