@@ -13,24 +13,17 @@ UAV pays the aggregation energy. Per round (ARCHITECTURE.md §3):
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from fedhub import rundir
 from fedhub.actors.calls import gather
 from fedhub.actors.learner import UPDATE_COLUMNS
 from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates
 
 _TAG_SAMPLE = 0x5A
 _TAG_DIAG = 0xD1
-
-
-def _savez_atomic(path: Path, arrays: dict) -> None:
-    """Compressed .npz written under a temporary name, then renamed: readers never see half a file."""
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
 
 
 def split(n: int, parts: int) -> list[int]:
@@ -188,7 +181,7 @@ class ClusterHead:
                   "indices": indices if indices is not None else np.zeros((0, self.b), np.int64)}
         for k, v in (table or {}).items():
             arrays[f"tr/{k}"] = v
-        _savez_atomic(self.log_dir / f"round-{t:06d}.npz", arrays)
+        rundir.savez_atomic(self.log_dir / f"round-{t:06d}.npz", arrays)
 
     # ---- diagnostics ---------------------------------------------------------------------------
 
@@ -219,7 +212,7 @@ class ClusterHead:
 
     def save(self, path: str) -> str:
         """Write the replay buffer (numpy arrays only, no pickle) to `path` (.npz)."""
-        _savez_atomic(Path(path), self.buffer.state_dict())
+        rundir.savez_atomic(Path(path), self.buffer.state_dict(), fsync=True)
         return path
 
     def restore(self, path: str) -> int:

@@ -9,12 +9,12 @@ It returns the round's metrics rows; the driver (`fedhub.run`) writes them to th
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from fedhub import rundir
 from fedhub.actors.calls import gather
 from fedhub.actors.messages import ClusterRound, Diagnosis, RoundResult
 
@@ -183,32 +183,21 @@ class GlobalServer:
         }
         return RoundResult(cluster_rows, glob, events, [x.row() for x in diags]).to_wire()
 
-    # ---- summary and checkpoints -----------------------------------------------------------------
-
-    def summary(self) -> dict:
-        """Figures for summary.json."""
-        srs = [sr for _, sr in self.evals]
-        return {"rounds": self.completed + 1, "rounds_total": self.rounds,
-                "final_success_rate": srs[-1] if srs else None,
-                "best_success_rate": max(srs) if srs else None,
-                "random_baseline": self.random_baseline,
-                "evaluations": [{"round": r, "success_rate": s} for r, s in self.evals],
-                "energy_total": dict(self.energy_total)}
+    # ---- checkpoints -----------------------------------------------------------------
 
     def save(self, directory: str) -> dict:
         """Write θ, the target and the server's state to `directory` (npz + JSON, no pickle)."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        np.savez(d / "global.npz", **{f"theta/{k}": v for k, v in self.theta.items()},
-                 **{f"target/{k}": v for k, v in self.target.items()})
+        rundir.savez_atomic(d / "global.npz", {**{f"theta/{k}": v for k, v in self.theta.items()},
+                                               **{f"target/{k}": v for k, v in self.target.items()}},
+                            compressed=False, fsync=True)
         sched = self.scheduler.state_dict()
         state = {"completed": self.completed, "evals": self.evals, "random_baseline": self.random_baseline,
                  "energy_total": self.energy_total, "prev_heads": self.prev_heads,
                  "uav_energy": self.uav_energy.tolist(),
                  "scheduler": {**sched, "cluster_heads": np.asarray(sched["cluster_heads"]).tolist()}}
-        tmp = d / "global.json.tmp"
-        tmp.write_text(json.dumps(state))
-        os.replace(tmp, d / "global.json")
+        rundir.atomic_write_json(d / "global.json", state, fsync=True)
         return {"round": self.completed}
 
     def restore(self, directory: str) -> int:

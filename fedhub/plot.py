@@ -1,22 +1,24 @@
-"""PNG figures of one run from its `metrics.jsonl` (the same data the live monitor shows).
+"""PNG figures of one run from its metrics rows (the same data the live monitor shows).
 
 `plot_run(run_dir, out_dir)` writes four figures and returns their paths:
 - `success.png`: test success rate vs round, with the random-policy baseline;
 - `ucr.png`: UCR (eq. 5, |∪_k M_k| / (K b)) per cluster vs round;
 - `energy_split.png`: energy per round, stacked by term (fly/train/comm/agg), summed over clusters;
 - `energy_cumulative.png`: cumulative energy per term (stacked) and the total.
-Post hoc and headless (matplotlib's Agg backend); never imported by the training path.
+Rounds on the x axes count from 1 (the files count from 0). Post hoc and headless (matplotlib's
+Agg backend); never imported by the training path.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-ENERGY_TERMS = ("fly", "train", "comm", "agg")
+from fedhub import rundir
+
+ENERGY_TERMS = rundir.ENERGY_TERMS
 TERM_COLORS = {"fly": "tab:cyan", "train": "tab:purple", "comm": "tab:orange", "agg": "tab:blue"}
 FIGURES = ("success.png", "ucr.png", "energy_split.png", "energy_cumulative.png")
 
@@ -45,26 +47,21 @@ def _is_num(x: Any) -> bool:
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> RunData:
-    """Read `RUN_DIR/metrics.jsonl`; raise PlotError if there is nothing to plot."""
-    path = Path(run_dir) / "metrics.jsonl"
+    """Read the run's metrics rows; raise PlotError if there is nothing to plot."""
+    path = Path(run_dir) / rundir.METRICS
     if not Path(run_dir).is_dir():
         raise PlotError(f"no such run dir: {run_dir}")
     if not path.is_file():
         raise PlotError(f"{path} does not exist: the run has not written any metrics yet")
     data = RunData()
-    with open(path, "rb") as f:
-        for line in f:
-            try:
-                row = json.loads(line)
-            except ValueError:
-                continue  # a partial last line of a running job, or debris
-            if not isinstance(row, dict) or not _is_num(row.get("round")):
-                continue
-            rnd = int(row["round"])
-            if row.get("kind") == "global":
-                data.globals[rnd] = row
-            elif row.get("kind") == "cluster":
-                data.clusters.setdefault(row.get("cluster"), {})[rnd] = row
+    for row in rundir.read_jsonl(path):  # a partial last line of a running job is skipped
+        if not _is_num(row.get("round")):
+            continue
+        rnd = int(row["round"])
+        if row.get("kind") == rundir.GlobalRow.KIND:
+            data.globals[rnd] = row
+        elif row.get("kind") == rundir.ClusterRow.KIND:
+            data.clusters.setdefault(row.get("cluster"), {})[rnd] = row
     if not data.globals and not data.clusters:
         raise PlotError(f"{path} has no metrics rows (kind 'global' or 'cluster')")
     return data
@@ -131,14 +128,14 @@ def plot_run(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str] | 
     ev = sorted((r, float(g["success_rate"])) for r, g in data.globals.items()
                 if _is_num(g.get("success_rate")))
     if ev:
-        ax.plot([r for r, _ in ev], [s for _, s in ev], marker="o", ms=3, label="EC-HFRL (greedy eval)")
+        ax.plot([r + 1 for r, _ in ev], [s for _, s in ev], marker="o", ms=3, label="EC-HFRL (greedy eval)")
     base = sorted((r, float(g["random_baseline"])) for r, g in data.globals.items()
                   if _is_num(g.get("random_baseline")))
     if base:
         if len({b for _, b in base}) == 1:
             ax.axhline(base[0][1], color="tab:red", ls="--", label="random policy")
         else:
-            ax.plot([r for r, _ in base], [b for _, b in base], color="tab:red", ls="--",
+            ax.plot([r + 1 for r, _ in base], [b for _, b in base], color="tab:red", ls="--",
                     label="random policy")
     if not ev:
         ax.text(0.5, 0.5, "no evaluation rounds yet", ha="center", va="center",
@@ -156,7 +153,7 @@ def plot_run(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str] | 
         pts = sorted((r, float(row["ucr"])) for r, row in data.clusters[c].items()
                      if _is_num(row.get("ucr")))
         if pts:
-            ax.plot([r for r, _ in pts], [u for _, u in pts], label=f"cluster {c}")
+            ax.plot([r + 1 for r, _ in pts], [u for _, u in pts], label=f"cluster {c}")
     ax.set(xlabel="round", ylabel=r"UCR $= |\bigcup_k M_k| \,/\, (K\,b)$", ylim=(0, 1.05),
            title=f"{name}: union coverage ratio (UCR) per cluster")
     ax.grid(alpha=0.3)
@@ -170,7 +167,7 @@ def plot_run(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str] | 
     for axis, terms in ((ax, ENERGY_TERMS), (ax2, ENERGY_TERMS[1:])):
         bottom = [0.0] * len(rounds)
         for k in terms:
-            axis.bar(rounds, per[k], bottom=bottom, color=TERM_COLORS[k], label=k, width=0.9)
+            axis.bar([r + 1 for r in rounds], per[k], bottom=bottom, color=TERM_COLORS[k], label=k, width=0.9)
             bottom = [b + x for b, x in zip(bottom, per[k], strict=True)]
         axis.set(xlabel="round")
         axis.legend(loc="best")
@@ -183,10 +180,10 @@ def plot_run(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str] | 
     fig, ax = plt.subplots(figsize=(7, 4))
     rounds, cum = cumulative_energy(data)
     if rounds:
-        ax.stackplot(rounds, *[cum[k] for k in ENERGY_TERMS], labels=list(ENERGY_TERMS),
+        ax.stackplot([r + 1 for r in rounds], *[cum[k] for k in ENERGY_TERMS], labels=list(ENERGY_TERMS),
                      colors=[TERM_COLORS[k] for k in ENERGY_TERMS], alpha=0.8)
         total = [sum(cum[k][i] for k in ENERGY_TERMS) for i in range(len(rounds))]
-        ax.plot(rounds, total, color="black", lw=1, label="total")
+        ax.plot([r + 1 for r in rounds], total, color="black", lw=1, label="total")
         ax.legend(loc="upper left")
     ax.set(xlabel="round", ylabel="cumulative energy (J)", title=f"{name}: cumulative energy")
     ax.grid(alpha=0.3)

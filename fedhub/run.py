@@ -1,14 +1,10 @@
 """The driver of a training job: run dir, actor system, rounds, checkpoints, resume, summary.
 
 The process that calls `train` is the supervisor (it owns `rt.init`). Per round it asks the
-GlobalServer for one EC-HFRL round and writes what comes back to the run dir (ARCHITECTURE.md §5,
-formats in docs/internals.md "Run directory"):
-
-    runs/<name>/config.yaml       resolved config        metrics.jsonl   cluster + global rows
-    events.jsonl, actors.json     (runtime + our kinds)   diagnostics.jsonl  KER/KTC per cluster
-    checkpoints/round-<t>/        θ, target, replay, state (npz + JSON, no pickle); latest.json
-    replay/c<c>/round-<t>.npz     durable experience log: new transitions, slots, sampled indices
-    summary.json                  at the end and on a graceful stop
+GlobalServer for one EC-HFRL round and writes what comes back to the run dir through
+`fedhub.rundir`, which owns the format (file names, row types, writer, atomic writes; also
+docs/internals.md "Run directory"). The summary is derived from the rows written
+(`rundir.summarise`), at the end, on a graceful stop and on a failure alike.
 
 A stop request (Ctrl-C, SIGTERM, the monitor's 'q') lets the current round finish, writes a
 checkpoint and stops every actor; a second request abandons the round.
@@ -17,15 +13,14 @@ checkpoint and stops every actor; a second request abandons the round.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import shutil
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 from fedhub import config as config_mod
+from fedhub import rundir
 
 CHECKPOINTS_KEPT = 2
 
@@ -75,71 +70,7 @@ def new_run_dir(cfg: config_mod.Config, run_dir: str | os.PathLike | None = None
     raise RunError(f"no free run dir name under {str(root)!r} for {base!r}")
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
-    """The directory of the newest complete checkpoint of a run, or None."""
-    p = Path(run_dir) / "checkpoints" / "latest.json"
-    if not p.exists():
-        return None
-    rec = json.loads(p.read_text())
-    d = Path(run_dir) / "checkpoints" / rec["dir"]
-    return d if d.exists() else None
-
-
-def _truncate_jsonl(path: Path, keep: Callable[[dict], bool]) -> None:
-    """Drop rows written after the checkpoint we resume from (they will be produced again)."""
-    if not path.exists():
-        return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a torn last line from a crash
-        if keep(row):
-            kept.append(line)
-    _atomic_write(path, "".join(x + "\n" for x in kept))
-
-
-class _Jsonl:
-    """Append-only JSON-lines file, one flushed line per row (readers tail it live)."""
-
-    def __init__(self, path: Path):
-        self.f = open(path, "a", buffering=1)  # noqa: SIM115 - closed in close()
-
-    def write(self, row: dict) -> None:
-        self.f.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
-
-    def close(self) -> None:
-        self.f.close()
-
-
-def _json_default(x):
-    import numpy as np
-
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
-
-
-def _finite(x):
-    """JSON has no NaN: non-finite floats become null."""
-    import math
-
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_finite(v) for v in x]
-    return x
+latest_checkpoint = rundir.latest_checkpoint
 
 
 # ---------------------------------------------------------------------------------------------
@@ -216,14 +147,14 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
     cfgd = config_mod.to_dict(cfg)
     rounds = cfg.run.rounds
     # On resume too: overrides of this session (e.g. more rounds) become the run's config.
-    _atomic_write(run_dir / "config.yaml", config_mod.dump(cfg))
-    (run_dir / "checkpoints").mkdir(exist_ok=True)
+    rundir.atomic_write_text(run_dir / rundir.CONFIG, config_mod.dump(cfg))
+    rundir.checkpoints_dir(run_dir).mkdir(exist_ok=True)
     start, prior_wall = 0, 0.0
     ckpt = latest_checkpoint(run_dir) if resume else None
     if resume:
         if ckpt is None:
             log("no checkpoint found: starting from round 0")
-        (run_dir / "summary.json").unlink(missing_ok=True)
+        (run_dir / rundir.SUMMARY).unlink(missing_ok=True)
     with _init_system(run_dir, cfg) as system:
         system.emit("run_started", supervisor_pid=os.getpid(), run=cfg.run.name, mode=cfg.runtime.mode,
                     rounds=rounds, resumed_from=None if ckpt is None else ckpt.name)
@@ -234,29 +165,25 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
             done = rt.get(gs.restore.remote(str(ckpt)), timeout=timeout)
             rt.get([h.restore.remote(str(ckpt / f"cluster-{c}.npz")) for c, h in enumerate(heads)],
                    timeout=timeout)
-            drv = json.loads((ckpt / "driver.json").read_text())
-            prior_wall = float(drv.get("wall_time_s", 0.0))
+            prior_wall = float(rundir.read_driver_state(ckpt).get("wall_time_s", 0.0))
             start = done + 1
-        for name in ("metrics.jsonl", "diagnostics.jsonl"):
-            _truncate_jsonl(run_dir / name, lambda row, s=start: int(row.get("round", -1)) < s)
-        metrics = _Jsonl(run_dir / "metrics.jsonl")
-        diagnostics = _Jsonl(run_dir / "diagnostics.jsonl")
+        for name in (rundir.METRICS, rundir.DIAGNOSTICS):
+            rundir.truncate_rows(run_dir / name, start)
+        metrics = rundir.JsonlWriter(run_dir / rundir.METRICS)
+        diagnostics = rundir.JsonlWriter(run_dir / rundir.DIAGNOSTICS)
         completed = start - 1
         stopped = False
         last_ckpt = completed if ckpt is not None else None
 
         def checkpoint(t: int) -> None:
             nonlocal last_ckpt
-            d = run_dir / "checkpoints" / f"round-{t:06d}"
+            d = rundir.checkpoint_dir(run_dir, t)
             d.mkdir(parents=True, exist_ok=True)
             rt.get(gs.save.remote(str(d)), timeout=timeout)
             rt.get([h.save.remote(str(d / f"cluster-{c}.npz")) for c, h in enumerate(heads)],
                    timeout=timeout)
-            _atomic_write(d / "driver.json", json.dumps(
-                {"round": t, "wall_time_s": prior_wall + time.time() - t_start}))
-            _atomic_write(run_dir / "checkpoints" / "latest.json", json.dumps({"round": t, "dir": d.name}))
-            for old in sorted((run_dir / "checkpoints").glob("round-*"))[:-CHECKPOINTS_KEPT]:
-                shutil.rmtree(old, ignore_errors=True)
+            rundir.write_driver_state(d, t, prior_wall + time.time() - t_start)
+            rundir.mark_latest(run_dir, d, t, keep=CHECKPOINTS_KEPT)
             last_ckpt = t
             system.emit("checkpoint", round=t, path=str(d.relative_to(run_dir)))
 
@@ -275,13 +202,13 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
                     break
                 res = RoundResult.from_wire(wire)
                 for row in res.clusters:
-                    metrics.write(_finite(row))
-                metrics.write(_finite(res.global_row))
+                    metrics.write(row)
+                metrics.write(res.global_row)
                 for row in res.diagnostics:
-                    diagnostics.write(_finite(row))
+                    diagnostics.write(row)
                 for ev in res.events:
                     ev = dict(ev)
-                    system.emit(ev.pop("kind"), **_finite(ev))
+                    system.emit(ev.pop("kind"), **rundir.finite(ev))
                 completed = t
                 if on_round is not None:
                     on_round(RoundReport(t, rounds, res.global_row, res.clusters, res.events))
@@ -289,59 +216,40 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
                     checkpoint(t)
             if stop.is_set() and completed < rounds - 1:
                 stopped = True
-            if abandoned:
-                # The server is still busy with the abandoned round: keep the last checkpoint
-                # (resume truncates the rows after it) and summarise from the rows written.
-                metrics.close()
-                summary = summary_from_metrics(run_dir / "metrics.jsonl", rounds)
-            else:
-                if stopped and completed >= 0 and last_ckpt != completed:
-                    checkpoint(completed)
-                summary = rt.get(gs.summary.remote(), timeout=timeout)
+            if not abandoned and stopped and completed >= 0 and last_ckpt != completed:
+                checkpoint(completed)
+            # An abandoned round leaves the server busy: the last checkpoint is kept (resume
+            # truncates the rows after it). Either way the summary comes from the rows written.
         except BaseException as exc:
             # The job cannot go on (e.g. a cluster head died): say so in the run dir, keep the
             # last checkpoint for --resume, and let the system stop every actor.
             if not isinstance(exc, KeyboardInterrupt):
+                metrics.close()
                 err = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-                _atomic_write(run_dir / "summary.json", json.dumps(_finite({
-                    "rounds": completed + 1, "rounds_total": rounds, "stopped": True,
-                    "error": err, "last_checkpoint": last_ckpt, "run": cfg.run.name,
-                    "wall_time_s": prior_wall + time.time() - t_start}), indent=2))
+                failed = rundir.summary_from_metrics(run_dir, rounds)
+                failed.rounds = completed + 1
+                _finish(failed, cfg, True, prior_wall + time.time() - t_start, last_ckpt, err)
+                rundir.atomic_write_json(run_dir / rundir.SUMMARY, failed, indent=2)
                 system.emit("run_failed", rounds=completed + 1, error=err)
             raise
         finally:
             metrics.close()
             diagnostics.close()
-        summary.update(run=cfg.run.name, mode=cfg.runtime.mode, stopped=bool(stopped),
-                       wall_time_s=prior_wall + time.time() - t_start,
-                       last_checkpoint=last_ckpt, seed=cfg.run.seed)
-        _atomic_write(run_dir / "summary.json", json.dumps(_finite(summary), indent=2))
+        summ = rundir.summary_from_metrics(run_dir, rounds)
+        _finish(summ, cfg, stopped, prior_wall + time.time() - t_start, last_ckpt)
+        rundir.atomic_write_json(run_dir / rundir.SUMMARY, summ, indent=2)
+        summary = summ.to_dict()
         system.emit("run_stopped" if stopped else "run_finished", rounds=summary["rounds"],
-                    final_success_rate=_finite(summary["final_success_rate"]))
+                    final_success_rate=summary["final_success_rate"])
     return summary
 
 
-def summary_from_metrics(path: Path, rounds_total: int) -> dict:
-    """The summary's figures recomputed from metrics.jsonl's global rows."""
-    rows = []
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if row.get("kind") == "global":
-                rows.append(row)
-    evals = [{"round": r["round"], "success_rate": r["success_rate"]} for r in rows
-             if r.get("success_rate") is not None]
-    srs = [e["success_rate"] for e in evals]
-    last = rows[-1] if rows else {}
-    return {"rounds": (last["round"] + 1) if rows else 0, "rounds_total": rounds_total,
-            "final_success_rate": srs[-1] if srs else None,
-            "best_success_rate": max(srs) if srs else None,
-            "random_baseline": last.get("random_baseline"), "evaluations": evals,
-            "energy_total": last.get("energy_total") or dict.fromkeys(
-                ("fly", "train", "comm", "agg", "total"), 0.0)}
+def _finish(summ: rundir.Summary, cfg: config_mod.Config, stopped: bool, wall_time_s: float,
+            last_ckpt: int | None, error: str | None = None) -> None:
+    """The run's facts that the rows do not hold."""
+    summ.run, summ.mode, summ.seed = cfg.run.name, cfg.runtime.mode, cfg.run.seed
+    summ.stopped, summ.wall_time_s = bool(stopped or error), wall_time_s
+    summ.last_checkpoint, summ.error = last_ckpt, error
 
 
 def _wait_round(rt, fut, stop: StopSignal, timeout: float, log) -> dict | None:

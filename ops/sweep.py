@@ -51,6 +51,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fedhub import rundir  # noqa: E402 - after the path is set
+
 TERMS = ("fly", "train", "comm", "agg", "total")
 MAX_WORKERS = 2  # this machine has 2 cores; every run is one process in local mode
 _ROUND = re.compile(r"^round\s+(\d+)/(\d+)")
@@ -155,7 +157,7 @@ def run_one(run: dict, progress: Progress) -> bool:
     """One `fedhub up` subprocess; its per-round lines feed the progress display."""
     key = f"{run['env_config']}/{run['variant']}/seed{run['seed']}"
     rd = run["run_dir"]
-    if (rd / "summary.json").is_file():
+    if rundir.read_summary(rd) is not None:
         progress.finish(key, True, "(already done, reused)")
         return True
     if rd.exists():  # debris of an interrupted run: start it again from scratch
@@ -180,7 +182,7 @@ def run_one(run: dict, progress: Progress) -> bool:
             proc.terminate()
             proc.wait(timeout=30)
             raise
-    ok = rc == 0 and (rd / "summary.json").is_file()
+    ok = rc == 0 and rundir.read_summary(rd) is not None
     progress.finish(key, ok, f"in {time.time() - t0:.0f} s" + ("" if ok else f" (exit {rc}, see {log})"))
     return ok
 
@@ -220,20 +222,16 @@ def heuristic_success(cfg: dict, t: int) -> float:
 
 
 def read_run(rd: Path) -> dict | None:
-    """One run's figures from summary.json, metrics.jsonl and config.yaml."""
-    if not (rd / "summary.json").is_file():
+    """One run's figures from its summary, metrics rows and config (through fedhub.rundir)."""
+    summ = rundir.read_summary(rd)
+    if summ is None:
         return None
     import yaml
 
-    summ = json.loads((rd / "summary.json").read_text())
-    cfg = yaml.safe_load((rd / "config.yaml").read_text())
+    cfg = yaml.safe_load((rd / rundir.CONFIG).read_text())
     ucr, ker, ktc, curve = [], [], [], []
     ucr_by_round: dict[int, list[float]] = {}
-    for line in (rd / "metrics.jsonl").read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:
-            continue
+    for row in rundir.metrics_rows(rd):
         if row.get("kind") == "cluster" and row.get("ucr") is not None:
             ucr.append(row["ucr"])
             ucr_by_round.setdefault(int(row["round"]), []).append(float(row["ucr"]))

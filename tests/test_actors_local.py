@@ -169,7 +169,7 @@ def test_checkpoint_round_trips_the_global_model(tmp_path):
     assert b.restore(str(tmp_path)) == 2
     for k in a.theta:
         np.testing.assert_array_equal(a.theta[k], b.theta[k])
-    assert b.summary()["best_success_rate"] == 0.5
+    assert b.evals == [(2, 0.5)]
 
 
 def test_messages_are_versioned_and_checked():

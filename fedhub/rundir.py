@@ -1,0 +1,645 @@
+"""The run directory as code: its file names, row and event types, one writer, one reader.
+
+Every file of `runs/<name>/` is named here, and every reader and writer of the rows goes
+through this module (the driver `fedhub.run`, the monitor, `fedhub plot`, `fedhub ps`, the
+sweep), so the format lives in one place. Layout (rounds in files are 0-based; everything
+shown to people counts from 1):
+
+    config.yaml                resolved config
+    metrics.jsonl              per round one `ClusterRow` per cluster, then one `GlobalRow`
+    diagnostics.jsonl          `DiagnosticsRow`: KER/KTC per cluster at diagnostic rounds
+    events.jsonl, actors.json  the runtime's events and actor table (plus our event kinds)
+    checkpoints/round-<t>/     global.npz, global.json, cluster-<c>.npz, driver.json
+    checkpoints/latest.json    {round, dir} of the newest complete checkpoint, written last
+    replay/c<c>/round-<t>.npz  the cluster heads' durable experience log
+    summary.json               `Summary`, at the end, on a graceful stop and on failure
+
+JSON-lines files are append-only, one flushed line per row, `null` for anything not measured
+(JSON has no NaN). Readers tolerate a torn last line (a writer mid-line or a crash). Every other
+file is written atomically (a temporary name, then `os.replace`): a reader never sees half.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, TypedDict
+
+# ---- names ----------------------------------------------------------------------------------
+
+CONFIG = "config.yaml"
+METRICS = "metrics.jsonl"
+EVENTS = "events.jsonl"
+DIAGNOSTICS = "diagnostics.jsonl"
+ACTORS = "actors.json"
+SUMMARY = "summary.json"
+CHECKPOINTS = "checkpoints"
+LATEST = "latest.json"
+DRIVER = "driver.json"
+REPLAY = "replay"
+
+ENERGY_TERMS = ("fly", "train", "comm", "agg")
+LEARNING_TERMS = ("train", "comm", "agg")
+#: Actor states in which a process should exist (from the runtime's table).
+LIVE_STATES = ("starting", "alive", "restarting")
+#: Shown instead of a live state when the supervisor that owned the actor is gone.
+STALE = "stale"
+
+PathLike = str | os.PathLike
+
+
+class RunDirError(RuntimeError):
+    """A run dir's file is missing or unreadable where it must not be."""
+
+
+# ---- row and event types --------------------------------------------------------------------
+
+
+class Energy(TypedDict):
+    """Joules per term, and their sum."""
+
+    fly: float
+    train: float
+    comm: float
+    agg: float
+    total: float
+
+
+def energy(d: Any = None) -> Energy:
+    """An `Energy` from a (possibly partial, possibly None) mapping; total defaults to the sum."""
+    d = d if isinstance(d, dict) else {}
+    out = {k: _num(d.get(k)) or 0.0 for k in ENERGY_TERMS}
+    total = _num(d.get("total"))
+    out["total"] = total if total is not None else sum(out[k] for k in ENERGY_TERMS)
+    return Energy(**out)
+
+
+class _Row:
+    """A row of a JSON-lines file: `to_row()` is what is written, `from_row()` parses strictly."""
+
+    KIND: ClassVar[str | None] = None
+
+    def to_row(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {"kind": self.KIND, **d} if self.KIND is not None else d
+
+    @classmethod
+    def from_row(cls, row: dict[str, Any]):
+        """The row as its type; `RunDirError` if it is of another kind or has other fields."""
+        row = dict(row)
+        if cls.KIND is not None and row.pop("kind", None) != cls.KIND:
+            raise RunDirError(f"not a {cls.KIND!r} row: {row!r:.200}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        if set(row) != names:
+            raise RunDirError(f"{cls.__name__} row: missing {sorted(names - set(row))}, "
+                              f"unknown {sorted(set(row) - names)}")
+        return cls(**row)
+
+
+@dataclass
+class ClusterRow(_Row):
+    """One cluster's round (`metrics.jsonl`, kind "cluster")."""
+
+    KIND: ClassVar[str] = "cluster"
+    round: int
+    cluster: int
+    cluster_head: int
+    K: int
+    b: int
+    budget: int
+    budget_used: int
+    buffer_size: int
+    ucr: float | None
+    """null before learning starts"""
+    td_loss: float | None
+    energy: Energy
+    """this round's joules of the cluster"""
+    t: float
+    active_learners: list[int] = field(default_factory=list)
+    explorers: list[int] = field(default_factory=list)
+
+
+@dataclass
+class GlobalRow(_Row):
+    """The round as a whole (`metrics.jsonl`, kind "global"), written after its cluster rows."""
+
+    KIND: ClassVar[str] = "global"
+    round: int
+    rounds_total: int
+    round_time_s: float
+    success_rate: float | None
+    """null when not evaluated this round"""
+    random_baseline: float | None
+    ker: float | None
+    """mean over clusters; null off the diagnostic rounds"""
+    ktc: float | None
+    stage: str
+    epsilon: float
+    energy_total: Energy
+    """cumulative joules since round 0"""
+    t: float
+
+
+@dataclass
+class DiagnosticsRow(_Row):
+    """KER/KTC of one cluster at a diagnostic round (`diagnostics.jsonl`)."""
+
+    cluster: int
+    round: int
+    stage: str
+    ker: float | None
+    ktc: float | None
+    subset_size: int
+    key_fraction: float
+
+
+class Event(TypedDict, total=False):
+    """A line of `events.jsonl`: always `t` and `kind`, then the kind's fields (docs/internals.md).
+
+    The driver's kinds: run_started (supervisor_pid, run, mode, rounds, resumed_from),
+    run_finished / run_stopped (rounds, final_success_rate), run_failed (rounds, error),
+    checkpoint (round, path); the global server's: ch_rotated (round, cluster, from_uav, to_uav).
+    """
+
+    t: float
+    kind: str
+    round: int
+    supervisor_pid: int
+
+
+@dataclass
+class Summary:
+    """`summary.json`. The figures come from the metrics rows (`summarise`); the driver adds
+    the run's facts (run, mode, stopped, wall time, last checkpoint, seed, error)."""
+
+    rounds: int
+    """rounds completed"""
+    rounds_total: int
+    final_success_rate: float | None
+    best_success_rate: float | None
+    random_baseline: float | None
+    evaluations: list[dict[str, Any]]
+    """[{round (0-based), success_rate}]"""
+    energy_total: Energy
+    run: str | None = None
+    mode: str | None = None
+    stopped: bool = False
+    wall_time_s: float | None = None
+    last_checkpoint: int | None = None
+    seed: int | None = None
+    error: str | None = None
+    """why the run could not go on (then stopped is true and --resume continues it)"""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        if d["error"] is None:
+            del d["error"]
+        return d
+
+
+def summarise(rows: Iterable[dict[str, Any]], rounds_total: int) -> Summary:
+    """The summary's figures from metrics rows (global rows; cluster rows are ignored). The one
+    derivation of the summary: the driver uses it at the end, on a stop and on a failure."""
+    glob = [r for r in rows if r.get("kind") == GlobalRow.KIND]
+    evals = [{"round": int(r["round"]), "success_rate": float(r["success_rate"])}
+             for r in glob if _num(r.get("success_rate")) is not None]
+    srs = [e["success_rate"] for e in evals]
+    last = glob[-1] if glob else {}
+    return Summary(rounds=int(last["round"]) + 1 if glob else 0, rounds_total=int(rounds_total),
+                   final_success_rate=srs[-1] if srs else None,
+                   best_success_rate=max(srs) if srs else None,
+                   random_baseline=last.get("random_baseline"), evaluations=evals,
+                   energy_total=energy(last.get("energy_total")))
+
+
+def summary_from_metrics(run_dir: PathLike, rounds_total: int) -> Summary:
+    """`summarise` over the run dir's `metrics.jsonl`."""
+    return summarise(read_jsonl(Path(run_dir) / METRICS), rounds_total)
+
+
+# ---- writing --------------------------------------------------------------------------------
+
+
+def finite(x: Any) -> Any:
+    """JSON has no NaN: non-finite floats become None (recursively); numpy scalars become Python."""
+    if hasattr(x, "item") and type(x).__module__ == "numpy" and getattr(x, "ndim", 1) == 0:
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite(v) for v in x]
+    return x
+
+
+def _json_default(x: Any) -> Any:
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return finite(x.item())
+    if isinstance(x, np.ndarray):
+        return finite(x.tolist())
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def dumps(obj: Any, **kw: Any) -> str:
+    """JSON text of a row, summary or table (NaN → null, numpy → Python)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        obj = obj.to_row() if isinstance(obj, _Row) else obj.to_dict()
+    return json.dumps(finite(obj), allow_nan=False, default=_json_default, **kw)
+
+
+class JsonlWriter:
+    """Append-only JSON-lines file, one flushed line per row (readers tail it live)."""
+
+    def __init__(self, path: PathLike):
+        self.path = Path(path)
+        self.f = open(self.path, "a", buffering=1)  # noqa: SIM115 - closed in close()
+
+    def write(self, row: dict[str, Any] | _Row) -> None:
+        self.f.write(dumps(row) + "\n")
+
+    def close(self) -> None:
+        self.f.close()
+
+    def __enter__(self) -> JsonlWriter:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def atomic_write_bytes(path: PathLike, data: bytes, fsync: bool = False) -> None:
+    """Write `data` under a temporary name in the same folder, then rename over `path`."""
+    path = Path(path)
+    tmp = _tmp_name(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def atomic_write_text(path: PathLike, text: str, fsync: bool = False) -> None:
+    atomic_write_bytes(path, text.encode(), fsync=fsync)
+
+
+def atomic_write_json(path: PathLike, obj: Any, fsync: bool = False, **kw: Any) -> None:
+    atomic_write_text(path, dumps(obj, **kw), fsync=fsync)
+
+
+def savez_atomic(path: PathLike, arrays: dict[str, Any], compressed: bool = True,
+                 fsync: bool = False) -> None:
+    """An .npz (no pickle) written under a temporary name, then renamed: readers never see half."""
+    import numpy as np
+
+    path = Path(path)
+    tmp = _tmp_name(path)
+    try:
+        with open(tmp, "wb") as f:
+            (np.savez_compressed if compressed else np.savez)(f, **arrays)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def truncate_rows(path: PathLike, before_round: int) -> None:
+    """Keep only the rows of rounds < `before_round` (resume: later rows are produced again).
+    A torn last line from a crash goes too."""
+    path = Path(path)
+    if not path.exists():
+        return
+    kept = [line for line, row in _lines(path.read_bytes())
+            if row is not None and _int(row.get("round"), -1) < before_round]
+    atomic_write_bytes(path, b"".join(line + b"\n" for line in kept))
+
+
+# ---- reading --------------------------------------------------------------------------------
+
+
+def _num(x: Any) -> float | None:
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else None
+
+
+def _int(x: Any, default: int) -> int:
+    return int(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else default
+
+
+def _lines(data: bytes) -> Iterator[tuple[bytes, dict[str, Any] | None]]:
+    for line in data.split(b"\n"):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except ValueError:
+            obj = None
+        yield line, obj if isinstance(obj, dict) else None
+
+
+def read_jsonl(path: PathLike) -> list[dict[str, Any]]:
+    """Every JSON object of a JSON-lines file (missing file: []); unreadable lines are skipped."""
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        return []
+    return [row for _, row in _lines(data) if row is not None]
+
+
+def metrics_rows(run_dir: PathLike, kind: str | None = None) -> list[dict[str, Any]]:
+    """The rows of `metrics.jsonl` (of one kind, "cluster" or "global", if given)."""
+    rows = read_jsonl(Path(run_dir) / METRICS)
+    return rows if kind is None else [r for r in rows if r.get("kind") == kind]
+
+
+def last_row(path: PathLike, kind: str | None = None, chunk: int = 1 << 16) -> dict | None:
+    """The last complete row (of `kind`) of a JSON-lines file, reading from the end."""
+    try:
+        f = open(path, "rb")  # noqa: SIM115 - closed below
+    except FileNotFoundError:
+        return None
+    with f:
+        end = f.seek(0, os.SEEK_END)
+        pos, tail = end, b""
+        while pos > 0:
+            pos = max(pos - chunk, 0)
+            f.seek(pos)
+            tail = f.read(end - pos)
+            rows = [r for _, r in _lines(tail if pos == 0 else tail.split(b"\n", 1)[-1])
+                    if r is not None and (kind is None or r.get("kind") == kind)]
+            if rows:
+                return rows[-1]
+            chunk *= 2
+    return None
+
+
+class JsonlTailer:
+    """Incremental reader of a JSON-lines file that another process is appending to.
+
+    `read_new()` returns the objects of the lines completed since the previous call. The file
+    may not exist yet; a last line without its newline is kept back until it is completed (the
+    writer may be mid-line); a line that is not a JSON object is counted in `bad_lines` and
+    skipped. If the file shrinks or is replaced it is read again from the start (`restarted`).
+    """
+
+    def __init__(self, path: PathLike):
+        self.path = Path(path)
+        self.offset = 0  # bytes consumed, including the partial tail kept in `_partial`
+        self.bad_lines = 0
+        self._partial = b""
+        self._ino: int | None = None
+        self.restarted = False  # the last read_new started the file over (truncated/replaced)
+
+    def read_new(self) -> list[dict[str, Any]]:
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return []
+        self.restarted = False
+        if st.st_size < self.offset or (self._ino is not None and st.st_ino != self._ino):
+            self.offset, self._partial = 0, b""
+            self.restarted = True
+        self._ino = st.st_ino
+        if st.st_size == self.offset:
+            return []
+        with open(self.path, "rb") as f:
+            f.seek(self.offset)
+            chunk = f.read(st.st_size - self.offset)
+        self.offset += len(chunk)
+        *lines, self._partial = (self._partial + chunk).split(b"\n")
+        out = []
+        for _, obj in _lines(b"\n".join(lines)):
+            if obj is None:
+                self.bad_lines += 1
+            else:
+                out.append(obj)
+        return out
+
+
+class JsonFile:
+    """A small JSON file replaced atomically by another process: parsed again only on change."""
+
+    def __init__(self, path: PathLike):
+        self.path = Path(path)
+        self._sig: tuple[int, int] | None = None
+        self.mtime: float | None = None
+
+    def forget(self) -> None:
+        self._sig = None
+
+    def read_if_changed(self) -> tuple[bool, Any]:
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return False, None
+        sig = (st.st_mtime_ns, st.st_size)
+        if sig == self._sig:
+            return False, None
+        try:
+            value = json.loads(self.path.read_bytes())
+        except (ValueError, OSError):
+            return False, None  # caught mid-write: keep the previous value, retry next poll
+        self._sig, self.mtime = sig, st.st_mtime
+        return True, value
+
+
+def read_json(path: PathLike) -> Any:
+    """A JSON file's value, or None if it is missing or unreadable."""
+    try:
+        return json.loads(Path(path).read_bytes())
+    except (OSError, ValueError):
+        return None
+
+
+def read_summary(run_dir: PathLike) -> dict[str, Any] | None:
+    s = read_json(Path(run_dir) / SUMMARY)
+    return s if isinstance(s, dict) else None
+
+
+# ---- actors and the supervisor --------------------------------------------------------------
+
+
+def pid_alive(pid: int) -> bool:
+    """True if `pid` is a live process on this host (a zombie counts as gone)."""
+    import psutil
+
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except (psutil.NoSuchProcess, psutil.ZombieProcess):
+        return False
+    except psutil.AccessDenied:
+        return True
+
+
+def supervisor_pid_of(events: Iterable[dict[str, Any]]) -> int | None:
+    """The supervisor pid of the latest `run_started` event (a resumed run has several)."""
+    pid = None
+    for ev in events:
+        if ev.get("kind") == "run_started":
+            p = ev.get("supervisor_pid", ev.get("pid"))
+            pid = p if isinstance(p, int) else pid
+    return pid
+
+
+def actor_role(row: dict[str, Any]) -> tuple[str, str]:
+    """(role, cluster) of an actors.json row: from its `labels`, else the top-level keys."""
+    labels = row.get("labels") if isinstance(row.get("labels"), dict) else row
+    role, cluster = labels.get("role"), labels.get("cluster")
+    return ("" if role is None else str(role)), ("" if cluster in (None, "") else str(cluster))
+
+
+def actor_state(row: dict[str, Any], supervisor_alive: bool | None) -> str:
+    """The state to show: a live state of a dead supervisor's actor is `stale`."""
+    state = str(row.get("state", "?"))
+    if supervisor_alive is False and state in LIVE_STATES:
+        return STALE
+    return state
+
+
+def read_actors(run_dir: PathLike, pid_alive: Callable[[int], bool] = pid_alive
+                ) -> tuple[list[dict[str, Any]], int | None, bool | None]:
+    """(actors.json rows, supervisor pid, supervisor alive?) of a run. `RunDirError` if the
+    table is missing or unreadable."""
+    run_dir = Path(run_dir)
+    path = run_dir / ACTORS
+    if not path.is_file():
+        raise RunDirError(f"{run_dir} has no {ACTORS} (not a run dir, or not started yet)")
+    rows = read_json(path)
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise RunDirError(f"cannot read {path}: not a list of objects")
+    sup = supervisor_pid_of(read_jsonl(run_dir / EVENTS))
+    return rows, sup, (None if sup is None else pid_alive(sup))
+
+
+# ---- checkpoints ----------------------------------------------------------------------------
+
+
+def checkpoints_dir(run_dir: PathLike) -> Path:
+    return Path(run_dir) / CHECKPOINTS
+
+
+def checkpoint_dir(run_dir: PathLike, t: int) -> Path:
+    return checkpoints_dir(run_dir) / f"round-{int(t):06d}"
+
+
+def list_checkpoints(run_dir: PathLike) -> list[Path]:
+    """The checkpoint folders of a run, oldest first."""
+    return sorted(checkpoints_dir(run_dir).glob("round-*"))
+
+
+def latest_checkpoint(run_dir: PathLike) -> Path | None:
+    """The folder of the newest complete checkpoint (the one `latest.json` names), or None."""
+    rec = read_json(checkpoints_dir(run_dir) / LATEST)
+    if not isinstance(rec, dict) or not isinstance(rec.get("dir"), str):
+        return None
+    d = checkpoints_dir(run_dir) / rec["dir"]
+    return d if d.is_dir() else None
+
+
+def write_driver_state(d: PathLike, t: int, wall_time_s: float) -> None:
+    atomic_write_json(Path(d) / DRIVER, {"round": int(t), "wall_time_s": float(wall_time_s)},
+                      fsync=True)
+
+
+def read_driver_state(d: PathLike) -> dict[str, Any]:
+    rec = read_json(Path(d) / DRIVER)
+    if not isinstance(rec, dict):
+        raise RunDirError(f"checkpoint {d} has no readable {DRIVER}")
+    return rec
+
+
+def mark_latest(run_dir: PathLike, d: PathLike, t: int, keep: int) -> None:
+    """Name `d` the newest complete checkpoint (written last), then drop all but `keep`."""
+    atomic_write_json(checkpoints_dir(run_dir) / LATEST, {"round": int(t), "dir": Path(d).name},
+                      fsync=True)
+    for old in list_checkpoints(run_dir)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ---- the state of a run (for `fedhub ps`) -------------------------------------------------------
+
+
+@dataclass
+class RunInfo:
+    """One line of `fedhub ps`: where a run stands, from its files only."""
+
+    name: str
+    path: str
+    state: str
+    """running | finished | stopped | failed | dead (supervisor gone, no summary) | created"""
+    round: int
+    """rounds completed (a count: round 3/10 means three are done)"""
+    rounds_total: int | None
+    success_rate: float | None
+    started: float | None
+    wall_time_s: float | None
+
+
+def run_info(run_dir: PathLike, now: float, pid_alive: Callable[[int], bool] = pid_alive
+             ) -> RunInfo:
+    run_dir = Path(run_dir)
+    events = read_jsonl(run_dir / EVENTS)
+    starts = [e for e in events if e.get("kind") == "run_started"]
+    started = _num(starts[0].get("t")) if starts else None
+    summary = read_summary(run_dir)
+    g = last_row(run_dir / METRICS, GlobalRow.KIND) or {}
+    done = _int(g.get("round"), -1) + 1
+    total = g.get("rounds_total")
+    if summary is not None:
+        state = "failed" if summary.get("error") else "stopped" if summary.get("stopped") \
+            else "finished"
+        return RunInfo(run_dir.name, str(run_dir), state, _int(summary.get("rounds"), done),
+                       summary.get("rounds_total", total), summary.get("final_success_rate"),
+                       started, _num(summary.get("wall_time_s")))
+    sup = supervisor_pid_of(starts)
+    if sup is None:
+        state = "created"
+    else:
+        state = "running" if pid_alive(sup) else "dead"
+    if total is None and starts:
+        total = starts[-1].get("rounds")
+    evals = [r for r in [g] if _num(r.get("success_rate")) is not None]
+    last_t = _num(events[-1].get("t")) if events else None
+    wall = None
+    if started is not None:
+        wall = (now if state == "running" else (last_t or started)) - started
+    return RunInfo(run_dir.name, str(run_dir), state, max(done, 0), total,
+                   evals[0]["success_rate"] if evals else _last_success(run_dir), started, wall)
+
+
+def _last_success(run_dir: Path) -> float | None:
+    srs = [r["success_rate"] for r in metrics_rows(run_dir, GlobalRow.KIND)
+           if _num(r.get("success_rate")) is not None]
+    return srs[-1] if srs else None
+
+
+def find_runs(root: PathLike) -> list[Path]:
+    """The run dirs directly under `root` (a folder with a config.yaml or an events.jsonl)."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir()
+                  if p.is_dir() and ((p / CONFIG).is_file() or (p / EVENTS).is_file()))
+
