@@ -1,7 +1,8 @@
 """The live monitor rendered to a recording console from a scripted run dir.
 
-The run dir is written the way `fedhub up` and the runtime write it (docs/internals.md, "Run
-directory"); the screen must show the values it was fed.
+The run dir is written the way `fedhub up` and the runtime write it: rows are built from the
+real row types of `fedhub.rundir` (a field the system stops writing breaks these fixtures) and
+written by its writer; the screen must show the values it was fed.
 """
 
 from __future__ import annotations
@@ -16,42 +17,40 @@ import time
 import pytest
 from rich.console import Console
 
-from fedhub import cli, monitor
+from fedhub import cli, monitor, rundir
 
 T0 = 1_700_000_000.0
 
 
 def _energy(fly, train, comm, agg):
-    return {"fly": fly, "train": train, "comm": comm, "agg": agg,
-            "total": fly + train + comm + agg}
+    return rundir.energy({"fly": fly, "train": train, "comm": comm, "agg": agg})
 
 
 def cluster_row(rnd, cluster, ucr, **kw):
-    row = {"kind": "cluster", "round": rnd, "cluster": cluster, "cluster_head": 3 + cluster,
-           "K": 4, "b": 16, "budget": 96, "budget_used": 96, "buffer_size": 96 * (rnd + 1),
-           "ucr": ucr, "td_loss": 0.0421, "energy": _energy(812.5, 20.0, 6.0, 1.5),
-           "t": T0 + rnd}
-    row.update(kw)
-    return row
+    fields = dict(round=rnd, cluster=cluster, cluster_head=3 + cluster, K=4, b=16, budget=96,
+                  budget_used=96, buffer_size=96 * (rnd + 1), ucr=ucr, td_loss=0.0421,
+                  energy=_energy(812.5, 20.0, 6.0, 1.5), t=T0 + rnd, active_learners=[0, 1, 2, 3],
+                  explorers=[4, 5])
+    return rundir.ClusterRow(**{**fields, **kw}).to_row()
 
 
 def global_row(rnd, success, total=10, energy=None, **kw):
-    row = {"kind": "global", "round": rnd, "rounds_total": total, "round_time_s": 0.5,
-           "success_rate": success, "random_baseline": 0.0312, "ker": None, "ktc": None,
-           "stage": "discovery", "epsilon": 0.8, "t": T0 + rnd,
-           "energy_total": energy or _energy(1000.0 * (rnd + 1), 40.0, 12.0, 3.0)}
-    row.update(kw)
-    return row
+    fields = dict(round=rnd, rounds_total=total, round_time_s=0.5, success_rate=success,
+                  random_baseline=0.0312, ker=None, ktc=None, stage="discovery", epsilon=0.8,
+                  t=T0 + rnd, energy_total=energy or _energy(1000.0 * (rnd + 1), 40.0, 12.0, 3.0))
+    return rundir.GlobalRow(**{**fields, **kw}).to_row()
 
 
 def append_jsonl(path, rows):
-    with open(path, "a") as f:
+    with rundir.JsonlWriter(path) as w:
         for r in rows:
-            f.write(json.dumps(r) + "\n")
+            w.write(r)
 
 
 def actor(name, role, pid, state, restarts=0, hb=None, cluster=None):
-    return {"name": name, "role": role, "cluster": cluster, "pid": pid, "state": state,
+    """An actors.json row as the runtime writes it: role and cluster as generic labels."""
+    labels = {"role": role, **({"cluster": cluster} if cluster is not None else {})}
+    return {"name": name, "labels": labels, "pid": pid, "state": state,
             "restarts": restarts, "last_heartbeat": hb if hb is not None else time.time()}
 
 
@@ -85,7 +84,7 @@ def write_running_job(d):
         {"t": T0, "kind": "run_started", "pid": me},
         {"t": T0 + 1, "kind": "actor_died", "name": "explorer-c1-0", "exitcode": -9},
         {"t": T0 + 2, "kind": "actor_restarted", "name": "explorer-c1-0", "restarts": 1},
-        {"t": T0 + 2, "kind": "ch_rotated", "cluster": 0, "cluster_head": 5},
+        {"t": T0 + 2, "kind": "ch_rotated", "round": 2, "cluster": 0, "from_uav": 3, "to_uav": 5},
         {"t": T0 + 3, "kind": "rejected_input", "actor": "learner-c0-1", "reason": "oversized"},
     ])
     append_jsonl(d / "metrics.jsonl", [
@@ -124,10 +123,12 @@ def test_screen_shows_the_values_it_was_fed(run_dir):
     for name in ("global", "explorer-c1-0", "learner-c0-1"):
         assert name in text
     assert "restarting" in text and "alive" in text
-    # events
-    for kind in ("actor_died", "actor_restarted", "ch_rotated", "rejected_input"):
+    # events; CH rotations summarised (rounds shown from 1), not an event line each
+    for kind in ("actor_died", "actor_restarted", "rejected_input"):
         assert kind in text
-    assert "1 died · 1 restarted · 1 CH rotations · 1 rejected" in text
+    assert "1 died · 1 restarted · 1 rejected" in text
+    assert "CH rotations: 1 in round 3 · 1 in all · latest c0 UAV 3→5" in text
+    assert "clusters · round 3" in text  # the cluster rows of file round 2
 
 
 def test_screen_follows_rows_appended_between_frames(run_dir):
@@ -374,11 +375,10 @@ def test_routine_events_do_not_hide_a_death(run_dir):
     mon = monitor.Monitor(run_dir, console=recording_console(width=200, height=40))
     # Execute
     text = screen(mon)
-    # Assert: the death is pinned; one line per round carries all four clusters' rotations
+    # Assert: the death stays in view; the rotations are one summary line (rounds from 1)
     assert "actor_died" in text and "name=explorer-c1-0" in text
-    assert "earlier alerts above" in text
-    assert "round=59  c0 0→3  c1 1→3  c2 2→3  c3 3→3" in text
-    assert "236 CH rotations" in text
+    assert "CH rotations: 4 in round 60 · 236 in all · latest c3 UAV 3→3" in text
+    assert sum("ch_rotated" in line for line in text.splitlines()) == 0
 
 
 def test_notes_from_the_supervisor_appear_in_the_event_log(run_dir):

@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if not live:
         console.print(mon.snapshot())
         return 0
-    health = mon.run()
+    health = monitor.watch(mon)
     # Back on the normal screen: say where the job stands.
     console.print(mon.final_lines())
     if health.status == "running":
