@@ -75,8 +75,8 @@ class Energy(TypedDict):
 def energy(d: Any = None) -> Energy:
     """An `Energy` from a (possibly partial, possibly None) mapping; total defaults to the sum."""
     d = d if isinstance(d, dict) else {}
-    out = {k: _num(d.get(k)) or 0.0 for k in ENERGY_TERMS}
-    total = _num(d.get("total"))
+    out = {k: num(d.get(k)) or 0.0 for k in ENERGY_TERMS}
+    total = num(d.get("total"))
     out["total"] = total if total is not None else sum(out[k] for k in ENERGY_TERMS)
     return Energy(**out)
 
@@ -209,7 +209,7 @@ def summarise(rows: Iterable[dict[str, Any]], rounds_total: int) -> Summary:
     derivation of the summary: the driver uses it at the end, on a stop and on a failure."""
     glob = [r for r in rows if r.get("kind") == GlobalRow.KIND]
     evals = [{"round": int(r["round"]), "success_rate": float(r["success_rate"])}
-             for r in glob if _num(r.get("success_rate")) is not None]
+             for r in glob if num(r.get("success_rate")) is not None]
     srs = [e["success_rate"] for e in evals]
     last = glob[-1] if glob else {}
     return Summary(rounds=int(last["round"]) + 1 if glob else 0, rounds_total=int(rounds_total),
@@ -340,7 +340,7 @@ def truncate_rows(path: PathLike, before_round: int) -> None:
 # ---- reading --------------------------------------------------------------------------------
 
 
-def _num(x: Any) -> float | None:
+def num(x: Any) -> float | None:
     return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else None
 
 
@@ -602,7 +602,7 @@ def run_info(run_dir: PathLike, now: float, pid_alive: Callable[[int], bool] = p
     run_dir = Path(run_dir)
     events = read_jsonl(run_dir / EVENTS)
     starts = [e for e in events if e.get("kind") == "run_started"]
-    started = _num(starts[0].get("t")) if starts else None
+    started = num(starts[0].get("t")) if starts else None
     summary = read_summary(run_dir)
     g = last_row(run_dir / METRICS, GlobalRow.KIND) or {}
     done = _int(g.get("round"), -1) + 1
@@ -612,7 +612,7 @@ def run_info(run_dir: PathLike, now: float, pid_alive: Callable[[int], bool] = p
             else "finished"
         return RunInfo(run_dir.name, str(run_dir), state, _int(summary.get("rounds"), done),
                        summary.get("rounds_total", total), summary.get("final_success_rate"),
-                       started, _num(summary.get("wall_time_s")))
+                       started, num(summary.get("wall_time_s")))
     sup = supervisor_pid_of(starts)
     if sup is None:
         state = "created"
@@ -620,8 +620,8 @@ def run_info(run_dir: PathLike, now: float, pid_alive: Callable[[int], bool] = p
         state = "running" if pid_alive(sup) else "dead"
     if total is None and starts:
         total = starts[-1].get("rounds")
-    evals = [r for r in [g] if _num(r.get("success_rate")) is not None]
-    last_t = _num(events[-1].get("t")) if events else None
+    evals = [r for r in [g] if num(r.get("success_rate")) is not None]
+    last_t = num(events[-1].get("t")) if events else None
     wall = None
     if started is not None:
         wall = (now if state == "running" else (last_t or started)) - started
@@ -631,7 +631,7 @@ def run_info(run_dir: PathLike, now: float, pid_alive: Callable[[int], bool] = p
 
 def _last_success(run_dir: Path) -> float | None:
     srs = [r["success_rate"] for r in metrics_rows(run_dir, GlobalRow.KIND)
-           if _num(r.get("success_rate")) is not None]
+           if num(r.get("success_rate")) is not None]
     return srs[-1] if srs else None
 
 
