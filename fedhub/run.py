@@ -153,7 +153,7 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
     ckpt = latest_checkpoint(run_dir) if resume else None
     if resume:
         if ckpt is None:
-            log("no checkpoint found: starting from round 0")
+            log("no checkpoint found: starting from the first round")
         (run_dir / rundir.SUMMARY).unlink(missing_ok=True)
     with _init_system(run_dir, cfg) as system:
         system.emit("run_started", supervisor_pid=os.getpid(), run=cfg.run.name, mode=cfg.runtime.mode,

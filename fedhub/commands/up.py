@@ -3,14 +3,22 @@
 Everything is validated before anything starts: a bad config exits with code 2 and a message
 naming the field, leaving no run dir and no process behind. Ctrl-C or SIGTERM (or 'q' in the
 live monitor) stops gracefully: the round in flight finishes, a checkpoint is written, every
-actor is stopped; a second Ctrl-C abandons the round.
+actor is stopped; a second Ctrl-C abandons the round. SIGHUP (the terminal closed) stops the same
+way, and output that has nowhere to go (a closed pipe, `| tee` killed by the same Ctrl-C, a
+closed terminal) is dropped instead of ending the job: the checkpoint and summary still happen.
+
+Output: a header line, then (`--no-tui`) one line per round with its ETA, then the summary once.
+Rounds are shown counting from 1 (the files count from 0).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 HELP = "run a training job (EC-HFRL actors as OS processes) from a config"
@@ -29,19 +37,71 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue a run from its last checkpoint (its config.yaml is used)")
 
 
-def _fail(msg: str) -> int:
-    print(f"fedhub up: {msg}", file=sys.stderr)
+class Output:
+    """Prints that never take the job down: once a stream is gone (EPIPE, EIO), it is pointed at
+    /dev/null and later lines to it are dropped; the job carries on to its checkpoint."""
+
+    def __init__(self) -> None:
+        self.lost: set[str] = set()
+
+    def __call__(self, msg: str, err: bool = False) -> None:
+        name = "stderr" if err else "stdout"
+        if name in self.lost:
+            return
+        stream = sys.stderr if err else sys.stdout
+        try:
+            print(msg, file=stream, flush=True)
+        except (BrokenPipeError, OSError, ValueError):
+            self.lost.add(name)
+            # Python flushes the stream again at exit: let that find /dev/null, not a dead pipe.
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, stream.fileno())
+                os.close(devnull)
+
+
+def _fail(msg: str, out: Output | None = None) -> int:
+    (out or Output())(f"fedhub up: {msg}", err=True)
     return 2
 
 
-def progress_line(rep) -> str:
-    """One concise line per round for the non-TUI output."""
+def header_line(cfg, run_dir: Path, resume: bool) -> str:
+    """The first line of a job: what runs where."""
+    t, p = cfg.topology, cfg.protocol
+    verb = "resuming" if resume else "starting"
+    return (f"fedhub up: {verb} {cfg.run.name or 'run'} · {cfg.env.name} · {cfg.run.rounds} rounds "
+            f"· {t.clusters} clusters × {t.uavs_per_cluster} UAVs · K={p.K} b={p.b} B={p.budget} "
+            f"· {cfg.runtime.mode} mode · run dir {run_dir}")
+
+
+class Eta:
+    """Time left from the rounds of this session (the first round is excluded: start-up)."""
+
+    def __init__(self) -> None:
+        self.first: tuple[int, float] | None = None
+
+    def __call__(self, rep, now: float | None = None) -> float | None:
+        now = time.monotonic() if now is None else now
+        if self.first is None:
+            self.first = (rep.round, now)
+            return None
+        r0, t0 = self.first
+        done = rep.round - r0
+        if done <= 0 or now <= t0:
+            return None
+        return (rep.rounds_total - 1 - rep.round) * (now - t0) / done
+
+
+def progress_line(rep, eta_s: float | None = None) -> str:
+    """One concise line per round for the non-TUI output (rounds from 1)."""
+    from fedhub.monitor.widgets import fmt_duration, fmt_joules, fmt_round
+
     g = rep.global_row
     ucrs = [r["ucr"] for r in rep.cluster_rows if r.get("ucr") is not None]
     losses = [r["td_loss"] for r in rep.cluster_rows if r.get("td_loss") is not None]
     used = sum(r["budget_used"] for r in rep.cluster_rows)
     width = len(str(rep.rounds_total))
-    parts = [f"round {rep.round + 1:>{width}}/{rep.rounds_total}"]
+    parts = [f"round {fmt_round(rep.round):>{width}}/{rep.rounds_total}"]
     sr = g.get("success_rate")
     parts.append(f"success {sr:6.1%}" if sr is not None else "success    -  ")
     parts.append(f"random {g['random_baseline']:.1%}" if g.get("random_baseline") is not None else "")
@@ -49,10 +109,11 @@ def progress_line(rep) -> str:
     parts.append(f"loss {sum(losses) / len(losses):.4f}" if losses else "loss    -   ")
     parts.append(f"exp {used}")
     parts.append(f"ε {g['epsilon']:.2f}")
-    parts.append(f"E {g['energy_total']['total'] / 1e3:,.1f} kJ")
+    parts.append(f"E {fmt_joules(g['energy_total']['total'])}")
     parts.append(f"{g['round_time_s']:.2f} s")
     if g.get("ker") is not None:
         parts.append(f"KER {g['ker']:+.3f}")
+    parts.append(f"ETA {fmt_duration(eta_s)}")
     n_ev = sum(1 for e in rep.events if e.get("kind") not in ("ch_rotated",))
     if n_ev:
         parts.append(f"({n_ev} event{'s' if n_ev > 1 else ''})")
@@ -60,12 +121,11 @@ def progress_line(rep) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
-
     # One BLAS thread per process, set before numpy loads here and in the forkserver (an
     # actor cannot change OpenBLAS' pool after numpy was imported; torch threads are separate).
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    out = Output()
     from fedhub import config
 
     overrides = list(args.overrides)
@@ -119,11 +179,12 @@ def run(args: argparse.Namespace) -> int:
         if live.get("session") is not None:
             live["session"].mark_stopping(msg)
         elif not use_tui:
-            print(f"fedhub up: {msg}", file=sys.stderr, flush=True)
+            out(f"fedhub up: {msg}", err=True)
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    print(f"fedhub up: run dir {run_dir} ({cfg.runtime.mode} mode, {cfg.run.rounds} rounds)",
-          flush=True)
+    # SIGHUP: the terminal closed; stop as gracefully as for Ctrl-C (its output is dropped).
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    out(header_line(cfg, run_dir, bool(args.resume)))
+    eta = Eta()
     try:
         if use_tui:
             with monitor.live_session(run_dir) as session:
@@ -134,24 +195,18 @@ def run(args: argparse.Namespace) -> int:
         else:
             summary = run_mod.train(
                 cfg, run_dir, resume=bool(args.resume), stop=stop,
-                on_round=lambda rep: print(progress_line(rep), flush=True),
-                log=lambda msg: print(f"fedhub up: {msg}", file=sys.stderr, flush=True))
+                on_round=lambda rep: out(progress_line(rep, eta(rep))),
+                log=lambda msg: out(f"fedhub up: {msg}", err=True))
     except Exception as exc:  # the job failed: the run dir says why, and it can be resumed
-        print(f"fedhub up: run failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
-        print(f"fedhub up: the last checkpoint is kept; continue with: fedhub up --resume {run_dir}",
-              file=sys.stderr)
+        out(f"fedhub up: run failed: {type(exc).__name__}: {exc}", err=True)
+        out(f"fedhub up: the last checkpoint is kept; continue with: fedhub up --resume {run_dir}",
+            err=True)
         return 1
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    sr, best, base = (summary.get(k) for k in ("final_success_rate", "best_success_rate",
-                                                "random_baseline"))
+    from fedhub import rundir
+    from fedhub.monitor.widgets import summary_text
 
-    def pct(x):
-        return "-" if x is None else f"{x:.1%}"
-
-    state = "stopped" if summary.get("stopped") else "finished"
-    print(f"fedhub up: {state} after {summary['rounds']} rounds in {summary['wall_time_s']:.1f} s: "
-          f"final success {pct(sr)}, best {pct(best)}, random baseline {pct(base)}, energy "
-          f"{summary['energy_total']['total'] / 1e3:,.1f} kJ; {run_dir}/summary.json", flush=True)
+    out(f"fedhub up: {summary_text(summary)} · {run_dir / rundir.SUMMARY}")
     return 0

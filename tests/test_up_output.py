@@ -1,0 +1,132 @@
+"""`fedhub up`'s output: header, per-round lines with an ETA, one summary; and a graceful stop
+that keeps its checkpoint and summary when stdout/stderr are gone (a closed pipe, `| tee`
+killed by the same Ctrl-C, a closed terminal)."""
+
+from __future__ import annotations
+
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from fedhub import rundir
+from fedhub.commands import up
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+TIMEOUT = 120
+
+
+@pytest.fixture
+def start():
+    procs = []
+
+    def _start(argv, **kw):
+        p = subprocess.Popen(argv, start_new_session=True, **kw)
+        procs.append(p)
+        return p
+
+    yield _start
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=30)
+
+
+def read_until(stream, prefix: str, timeout: float = TIMEOUT) -> list[str]:
+    """Lines of `stream` up to and including the first that starts with `prefix`."""
+    sel = selectors.DefaultSelector()
+    sel.register(stream, selectors.EVENT_READ)
+    lines, buf = [], b""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not sel.select(timeout=1.0):
+            continue
+        chunk = os.read(stream.fileno(), 4096)
+        if not chunk:
+            break
+        buf += chunk
+        while b"\n" in buf:
+            line, buf = buf.split(b"\n", 1)
+            lines.append(line.decode())
+            if lines[-1].startswith(prefix):
+                return lines
+    raise AssertionError(f"no line starting with {prefix!r} within {timeout}s: {lines}")
+
+
+def fedhub_up(run_dir, *extra):
+    return [sys.executable, "-m", "fedhub", "up", str(SMOKE), "--no-tui", "--mode", "local",
+            "--run-dir", str(run_dir), *extra]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_graceful_stop_survives_closed_stdout_and_stderr(tmp_path, start, sig):
+    # Prepare: a long job whose output pipes the reader closes after the first round
+    run_dir = tmp_path / "run"
+    p = start(fedhub_up(run_dir, "--rounds", "500"), stdout=subprocess.PIPE,
+              stderr=subprocess.PIPE)
+    read_until(p.stdout, "round ")
+    p.stdout.close()
+    p.stderr.close()
+    # Execute
+    p.send_signal(sig)
+    rc = p.wait(timeout=TIMEOUT)
+    # Assert: stopped cleanly, with a checkpoint of the last completed round and a summary
+    assert rc == 0
+    summary = rundir.read_summary(run_dir)
+    assert summary is not None and summary["stopped"] and "error" not in summary
+    assert 1 <= summary["rounds"] < 500
+    ckpt = rundir.latest_checkpoint(run_dir)
+    assert ckpt is not None
+    assert rundir.read_driver_state(ckpt)["round"] == summary["rounds"] - 1
+    assert summary["last_checkpoint"] == summary["rounds"] - 1
+
+
+def test_no_tui_prints_a_header_rounds_with_eta_and_the_summary_once(tmp_path, start):
+    run_dir = tmp_path / "run"
+    p = start(fedhub_up(run_dir, "--rounds", "3"), stdout=subprocess.PIPE,
+              stderr=subprocess.DEVNULL, text=True)
+    out, _ = p.communicate(timeout=TIMEOUT)
+    lines = out.splitlines()
+    assert p.returncode == 0, out
+    assert lines[0].startswith("fedhub up: starting") and "3 rounds" in lines[0]
+    assert "2 clusters" in lines[0] and str(run_dir) in lines[0]
+    rounds = [x for x in lines if x.startswith("round ")]
+    assert [x.split()[1] for x in rounds] == ["1/3", "2/3", "3/3"]  # counted from 1
+    assert all(" ETA " in x for x in rounds)
+    summaries = [x for x in lines if "final success" in x]
+    assert len(summaries) == 1 and "finished after 3/3 rounds" in summaries[0]
+    assert " kJ" in summaries[0] and "learning" in summaries[0]
+
+
+def test_eta_from_the_session_rounds():
+    class Rep:
+        def __init__(self, r):
+            self.round, self.rounds_total = r, 11
+
+    eta = up.Eta()
+    assert eta(Rep(0), now=100.0) is None  # the first round includes start-up
+    assert eta(Rep(2), now=104.0) == pytest.approx(8 * 2.0)  # 2 s a round, rounds 3..10 left
+
+
+def test_output_drops_lines_once_the_stream_is_gone(monkeypatch):
+    class Gone:
+        def write(self, s):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def flush(self):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def fileno(self):
+            raise ValueError("no fd")  # nothing to point at /dev/null
+
+    monkeypatch.setattr(sys, "stdout", Gone())
+    out = up.Output()
+    out("one")  # must not raise
+    out("two")
+    assert out.lost == {"stdout"}
