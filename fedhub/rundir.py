@@ -620,19 +620,16 @@ def run_info(run_dir: PathLike, now: float, pid_alive: Callable[[int], bool] = p
         state = "running" if pid_alive(sup) else "dead"
     if total is None and starts:
         total = starts[-1].get("rounds")
-    evals = [r for r in [g] if num(r.get("success_rate")) is not None]
+    success = num(g.get("success_rate"))
+    if success is None and g:  # not evaluated in the last round: the latest evaluation
+        srs = [r["success_rate"] for r in metrics_rows(run_dir, GlobalRow.KIND)
+               if num(r.get("success_rate")) is not None]
+        success = srs[-1] if srs else None
     last_t = num(events[-1].get("t")) if events else None
     wall = None
     if started is not None:
         wall = (now if state == "running" else (last_t or started)) - started
-    return RunInfo(run_dir.name, str(run_dir), state, max(done, 0), total,
-                   evals[0]["success_rate"] if evals else _last_success(run_dir), started, wall)
-
-
-def _last_success(run_dir: Path) -> float | None:
-    srs = [r["success_rate"] for r in metrics_rows(run_dir, GlobalRow.KIND)
-           if num(r.get("success_rate")) is not None]
-    return srs[-1] if srs else None
+    return RunInfo(run_dir.name, str(run_dir), state, max(done, 0), total, success, started, wall)
 
 
 def find_runs(root: PathLike) -> list[Path]:
