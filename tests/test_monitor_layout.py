@@ -67,7 +67,7 @@ def test_a_tiny_terminal_still_keeps_the_footer(run_dir):
 def test_big_terminal_keeps_every_panel(run_dir):
     write_running_job(run_dir)
     text = screen(monitor.Monitor(run_dir, console=recording_console(width=150, height=50)))
-    assert "actors · " in text and "explorer-c1-0" in text and "cumulative" in text
+    assert "actors · " in text and "explorer-c1-0" in text and "learning" in text
 
 
 def test_question_mark_toggles_a_legend_of_the_terms(run_dir):
@@ -97,8 +97,19 @@ def test_learning_energy_has_its_own_scale(run_dir):
     # Execute
     text = screen(mon)
     # Assert: learning is 0.1 % of all, and its terms are shares of learning (60/30/10 %)
-    assert "99.9% of all" in text and "0.1% of all" in text
-    assert "60.0%" in text and "30.0%" in text and "10.0%" in text
+    def row(label):
+        [line] = [x for x in text.splitlines() if f"│ {label} " in x]
+        return line
+    assert row("■ fly").rstrip(" │").endswith("99.9%")
+    assert row("learning").rstrip(" │").endswith("0.1%")
+    for term, share in (("train", "60.0%"), ("comm", "30.0%"), ("agg", "10.0%")):
+        assert row(f"  ■ {term}").rstrip(" │").endswith(share)
+
+
+def test_tiny_shares_are_not_shown_as_zero():
+    assert monitor.fmt_share(0.00019) == "0.019%" and monitor.fmt_share(0.5) == "50.0%"
+    assert monitor.fmt_share(0.0) == "0.0%" and monitor.fmt_share(None) == "—"
+    assert monitor.fmt_share(0.99981) == "99.98%" and monitor.fmt_share(1.0) == "100.0%"
 
 
 def test_actors_of_a_dead_supervisor_are_stale_not_alive(run_dir):

@@ -31,6 +31,7 @@ from fedhub.monitor.widgets import (
     fmt_num,
     fmt_pct,
     fmt_round,
+    fmt_share,
     sparkline,
     summary_text,
 )
@@ -39,6 +40,6 @@ from fedhub.rundir import JsonlTailer, pid_alive
 __all__ = [
     "TITLE", "ClusterView", "EventLog", "Grid", "Health", "JsonlTailer", "LiveSession", "Monitor",
     "RunFiles", "RunState", "StackedBar", "SuccessChart", "TailLines", "fmt_age", "fmt_duration",
-    "fmt_joules", "fmt_num", "fmt_pct", "fmt_round", "live_session", "pid_alive", "sparkline",
+    "fmt_joules", "fmt_num", "fmt_pct", "fmt_round", "fmt_share", "live_session", "pid_alive", "sparkline",
     "summary_text", "watch",
 ]

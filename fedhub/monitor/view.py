@@ -49,6 +49,7 @@ from fedhub.monitor.widgets import (
     fmt_num,
     fmt_pct,
     fmt_round,
+    fmt_share,
     rotation_line,
     summary_text,
 )
@@ -241,25 +242,25 @@ class Monitor:
         this = s.round_energy()
         tab = Grid()
         tab.add_column("term", no_wrap=True)
-        tab.add_column("this round", justify="right", no_wrap=True)
-        tab.add_column("cumulative", justify="right", no_wrap=True)
+        tab.add_column("round", justify="right", no_wrap=True)
+        tab.add_column("total", justify="right", no_wrap=True)
         tab.add_column("share", justify="right", no_wrap=True)
         learn_cum = sum(cum[k] for k in LEARNING_TERMS) if cum else None
         share = cum["fly"] / cum["total"] if cum and cum["total"] else None
         tab.add_row(Text("■ fly", style=TERM_STYLES["fly"]), fmt_joules(this["fly"]),
-                    fmt_joules(cum["fly"] if cum else None), Text(f"{fmt_pct(share)} of all"))
+                    fmt_joules(cum["fly"] if cum else None), fmt_share(share))
         tab.add_row(Text("learning", style="bold"),
                     fmt_joules(sum(this[k] for k in LEARNING_TERMS)), fmt_joules(learn_cum),
-                    Text(f"{fmt_pct(1 - share if share is not None else None)} of all"))
-        for k in LEARNING_TERMS:
+                    fmt_share(learn_cum / cum["total"] if cum and cum["total"] else None))
+        for k in LEARNING_TERMS:  # shares of the learning subtotal
             sh = cum[k] / learn_cum if cum and learn_cum else None
             tab.add_row(Text(f"  ■ {k}", style=TERM_STYLES[k]), fmt_joules(this[k]),
-                        fmt_joules(cum[k] if cum else None), fmt_pct(sh))
+                        fmt_joules(cum[k] if cum else None), fmt_share(sh))
         tab.add_row(Text("total", style="bold"), Text(fmt_joules(this["total"]), style="bold"),
                     Text(fmt_joules(cum["total"] if cum else None), style="bold"), "")
         bar = StackedBar(cum or this, terms=LEARNING_TERMS)
-        return Panel(Group(tab, bar), title="energy (J, post hoc) · learning shares and bar on "
-                     "their own scale", title_align="left", box=box.ROUNDED)
+        return Panel(Group(tab, bar), title="energy (J) · terms: % of learning",
+                     title_align="left", box=box.ROUNDED)
 
     def _energy_line(self) -> Panel:
         """The energy panel in one line, for small terminals."""

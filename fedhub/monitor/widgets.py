@@ -73,6 +73,14 @@ def fmt_joules(x: float | None) -> str:
     return f"{x:.1e} J"
 
 
+def fmt_share(x: float | None) -> str:
+    """A share as a percentage, never a false 0.0 % or 100.0 %: two significant digits below
+    0.1 %, and two decimals just under 100 %."""
+    if x is None or x == 0 or 0.001 <= x <= 0.999 or x >= 1:
+        return fmt_pct(x)
+    return f"{100 * x:.2g}%" if x < 0.001 else f"{100 * x:.2f}%"
+
+
 def fmt_round(t: Any) -> str:
     """A 0-based round of the files as people count it (from 1)."""
     return str(int(t) + 1) if isinstance(t, int) else "—"
