@@ -100,7 +100,7 @@ def test_learning_energy_has_its_own_scale(run_dir):
     def row(label):
         [line] = [x for x in text.splitlines() if f"│ {label} " in x]
         return line
-    assert row("■ fly").rstrip(" │").endswith("99.9%")
+    assert row("■ fly").rstrip(" │").endswith("99.90%")
     assert row("learning").rstrip(" │").endswith("0.1%")
     for term, share in (("train", "60.0%"), ("comm", "30.0%"), ("agg", "10.0%")):
         assert row(f"  ■ {term}").rstrip(" │").endswith(share)
