@@ -333,7 +333,7 @@ def truncate_rows(path: PathLike, before_round: int) -> None:
     if not path.exists():
         return
     kept = [line for line, row in _lines(path.read_bytes())
-            if row is not None and _int(row.get("round"), -1) < before_round]
+            if row is not None and int_or(row.get("round"), -1) < before_round]
     atomic_write_bytes(path, b"".join(line + b"\n" for line in kept))
 
 
@@ -344,7 +344,7 @@ def num(x: Any) -> float | None:
     return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else None
 
 
-def _int(x: Any, default: int) -> int:
+def int_or(x: Any, default: int) -> int:
     return int(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else default
 
 
@@ -576,67 +576,3 @@ def mark_latest(run_dir: PathLike, d: PathLike, t: int, keep: int) -> None:
                       fsync=True)
     for old in list_checkpoints(run_dir)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
-
-
-# ---- the state of a run (for `fedhub ps`) -------------------------------------------------------
-
-
-@dataclass
-class RunInfo:
-    """One line of `fedhub ps`: where a run stands, from its files only."""
-
-    name: str
-    path: str
-    state: str
-    """running | finished | stopped | failed | dead (supervisor gone, no summary) | created"""
-    round: int
-    """rounds completed (a count: round 3/10 means three are done)"""
-    rounds_total: int | None
-    success_rate: float | None
-    started: float | None
-    wall_time_s: float | None
-
-
-def run_info(run_dir: PathLike, now: float, pid_alive: Callable[[int], bool] = pid_alive
-             ) -> RunInfo:
-    run_dir = Path(run_dir)
-    events = read_jsonl(run_dir / EVENTS)
-    starts = [e for e in events if e.get("kind") == "run_started"]
-    started = num(starts[0].get("t")) if starts else None
-    summary = read_summary(run_dir)
-    g = last_row(run_dir / METRICS, GlobalRow.KIND) or {}
-    done = _int(g.get("round"), -1) + 1
-    total = g.get("rounds_total")
-    if summary is not None:
-        state = "failed" if summary.get("error") else "stopped" if summary.get("stopped") \
-            else "finished"
-        return RunInfo(run_dir.name, str(run_dir), state, _int(summary.get("rounds"), done),
-                       summary.get("rounds_total", total), summary.get("final_success_rate"),
-                       started, num(summary.get("wall_time_s")))
-    sup = supervisor_pid_of(starts)
-    if sup is None:
-        state = "created"
-    else:
-        state = "running" if pid_alive(sup) else "dead"
-    if total is None and starts:
-        total = starts[-1].get("rounds")
-    success = num(g.get("success_rate"))
-    if success is None and g:  # not evaluated in the last round: the latest evaluation
-        srs = [r["success_rate"] for r in metrics_rows(run_dir, GlobalRow.KIND)
-               if num(r.get("success_rate")) is not None]
-        success = srs[-1] if srs else None
-    last_t = num(events[-1].get("t")) if events else None
-    wall = None
-    if started is not None:
-        wall = (now if state == "running" else (last_t or started)) - started
-    return RunInfo(run_dir.name, str(run_dir), state, max(done, 0), total, success, started, wall)
-
-
-def find_runs(root: PathLike) -> list[Path]:
-    """The run dirs directly under `root` (a folder with a config.yaml or an events.jsonl)."""
-    root = Path(root)
-    if not root.is_dir():
-        return []
-    return sorted(p for p in root.iterdir()
-                  if p.is_dir() and ((p / CONFIG).is_file() or (p / EVENTS).is_file()))
-

@@ -13,6 +13,8 @@ import dataclasses
 import json
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from fedhub import rundir
@@ -50,11 +52,75 @@ def rows(run_dir: Path, now: float | None = None, pid_alive=rundir.pid_alive) ->
 
 
 def runs(root: Path, now: float | None = None, pid_alive=rundir.pid_alive) -> list[dict]:
-    """One `rundir.RunInfo` (as a dict) per run dir under `root`, oldest start first."""
+    """One `RunInfo` (as a dict) per run dir under `root`, oldest start first."""
     now = time.time() if now is None else now
-    infos = [rundir.run_info(d, now, pid_alive) for d in rundir.find_runs(root)]
+    infos = [run_info(d, now, pid_alive) for d in find_runs(root)]
     infos.sort(key=lambda i: (i.started is None, i.started or 0.0, i.name))
     return [dataclasses.asdict(i) for i in infos]
+
+
+# ---- the state of a run, from its files -------------------------------------------------------
+
+
+@dataclass
+class RunInfo:
+    """One line of `fedhub ps`: where a run stands, from its files only."""
+
+    name: str
+    path: str
+    state: str
+    """running | finished | stopped | failed | dead (supervisor gone, no summary) | created"""
+    round: int
+    """rounds completed (a count: round 3/10 means three are done)"""
+    rounds_total: int | None
+    success_rate: float | None
+    started: float | None
+    wall_time_s: float | None
+
+
+def run_info(run_dir: rundir.PathLike, now: float,
+             pid_alive: Callable[[int], bool] = rundir.pid_alive) -> RunInfo:
+    """Where a run stands, from its summary, its last global row and its events."""
+    run_dir = Path(run_dir)
+    events = rundir.read_jsonl(run_dir / rundir.EVENTS)
+    starts = [e for e in events if e.get("kind") == "run_started"]
+    started = rundir.num(starts[0].get("t")) if starts else None
+    summary = rundir.read_summary(run_dir)
+    g = rundir.last_row(run_dir / rundir.METRICS, rundir.GlobalRow.KIND) or {}
+    done = rundir.int_or(g.get("round"), -1) + 1
+    total = g.get("rounds_total")
+    if summary is not None:
+        state = "failed" if summary.get("error") else "stopped" if summary.get("stopped") \
+            else "finished"
+        return RunInfo(run_dir.name, str(run_dir), state, rundir.int_or(summary.get("rounds"), done),
+                       summary.get("rounds_total", total), summary.get("final_success_rate"),
+                       started, rundir.num(summary.get("wall_time_s")))
+    sup = rundir.supervisor_pid_of(starts)
+    if sup is None:
+        state = "created"
+    else:
+        state = "running" if pid_alive(sup) else "dead"
+    if total is None and starts:
+        total = starts[-1].get("rounds")
+    success = rundir.num(g.get("success_rate"))
+    if success is None and g:  # not evaluated in the last round: the latest evaluation
+        srs = [r["success_rate"] for r in rundir.metrics_rows(run_dir, rundir.GlobalRow.KIND)
+               if rundir.num(r.get("success_rate")) is not None]
+        success = srs[-1] if srs else None
+    last_t = rundir.num(events[-1].get("t")) if events else None
+    wall = None
+    if started is not None:
+        wall = (now if state == "running" else (last_t or started)) - started
+    return RunInfo(run_dir.name, str(run_dir), state, max(done, 0), total, success, started, wall)
+
+
+def find_runs(root: rundir.PathLike) -> list[Path]:
+    """The run dirs directly under `root` (a folder with a config.yaml or an events.jsonl)."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir()
+                  if p.is_dir() and ((p / rundir.CONFIG).is_file() or (p / rundir.EVENTS).is_file()))
 
 
 def _console():
