@@ -1,76 +1,85 @@
 """ClusterHead: one cluster's replay, its exact experience budget, K minibatches and FedAvg.
 
 The process is the *role*; LEACH decides which UAV of the cluster holds it each round, and that
-UAV pays the aggregation energy. Per round (ARCHITECTURE.md §3):
+UAV pays the aggregation energy. Per round (docs/internals.md, "One round"):
 
-1. ask the explorers for exactly B transitions (split over the Explorer processes), verify the
-   count (never more; a shortfall is reported), write them to the replay with the outcomes of
-   the episodes that ended, and to the durable log `replay/c<c>/round-<t>.npz`;
+1. ask the explorers for exactly B transitions (the plan splits B over the Explorer processes
+   and says which UAV flies which env slot), verify what comes back (never more; a shortfall is
+   an event), log them durably, then add them to the replay with the outcomes of the episodes
+   that ended;
 2. draw the K minibatches of size b in one `sample` call (indices logged → UCR);
 3. split them over the Learner processes, each serving many logical learners at once;
-4. priorities ← the returned |δ|; cluster model = FedAvg of the K; energy ledger entries.
+4. log the round's commit (indices, |δ|), priorities ← |δ|; cluster model = FedAvg of the K;
+   energy ledger entries.
+
+Recovery (docs/reliability.md): the buffer is a function of the experience log
+(`fedhub.experience`). A restarted cluster head rebuilds it in its constructor (newest snapshot
+plus the log after it) and serves the round in flight again: transitions already logged are
+reused, never flown again; a round it had already committed is answered from its cache, or
+re-run from the rebuilt buffer and checked against the logged commit.
 """
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
+import contextlib
 
 import numpy as np
 
+from fedhub import rundir
 from fedhub.actors.learner import UPDATE_COLUMNS
 from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates, RoundPlan
 from fedhub.config import Config, section_of
-from fedhub.runtime import gather
+from fedhub.runtime import emit, gather
+from fedhub.scheduler import shares
 
 _TAG_SAMPLE = 0x5A
 _TAG_DIAG = 0xD1
 
 
-def _savez_atomic(path: Path, arrays: dict) -> None:
-    """Compressed .npz written under a temporary name, then renamed: readers never see half a file."""
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def split(n: int, parts: int) -> list[int]:
-    """n split into `parts` near-equal shares that sum to n (larger shares first)."""
-    base, extra = divmod(int(n), int(parts))
-    return [base + (1 if i < extra else 0) for i in range(int(parts))]
-
-
 class ClusterHead:
-    """The cluster-head role of cluster `cluster` (state: replay buffer and energy ledger)."""
+    """The cluster-head role of cluster `cluster` (state: replay buffer, from its log)."""
 
-    def __init__(self, cluster: int, cfg: Config | dict, spec: dict, run_dir: str | None = None):
-        from fedhub import energy
+    def __init__(self, cluster: int, cfg: Config | dict, spec: dict, run_dir: str | None = None,
+                 explorers: list | None = None, learners: list | None = None):
+        from fedhub import energy, experience
         from fedhub.rl import replay
 
         self.cluster = int(cluster)
         self.cfg = cfg = section_of(Config, cfg)
         self.spec = spec
-        self.run_dir = run_dir
-        p, r = cfg.protocol, cfg.replay
+        p, r, e = cfg.protocol, cfg.replay, cfg.energy
         self.seed = cfg.run.seed
-        self.K, self.b, self.budget = p.K, p.b, p.budget
+        self.K, self.b = p.K, p.b
         meta = {k: np.dtype(v) for k, v in spec["meta"].items()}
         episode = {k: np.dtype(v) for k, v in spec["episode"].items()}
         self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode)
-        self.buffer = replay.make_replay(r.kind, r.capacity, self.schema,
-                                         alpha=r.alpha, beta=r.beta0, eps=r.eps)
+
+        def make_buffer():
+            return replay.make_replay(r.kind, r.capacity, self.schema, alpha=r.alpha, beta=r.beta0,
+                                      eps=r.eps)
+
+        store_dir = rundir.replay_dir(run_dir, self.cluster) if run_dir else None
+        self.store = experience.ExperienceStore(make_buffer, store_dir, fsync=r.log_fsync,
+                                                log=r.log_experience)
+        info = self.store.open()
+        if info.get("last_round", -1) >= 0 or info.get("pending") is not None:
+            with contextlib.suppress(RuntimeError):  # no runtime system: a bare object (tests)
+                emit("cluster_head_recovered", cluster=self.cluster, **info)
         self.ledger = energy.EnergyLedger(1 + self.cluster, cfg.topology.uavs_per_cluster)
-        self.energy_model = EnergyModel(cfg)
-        self.explorers: list = []
-        self.learners: list = []
-        self.log_dir = None
-        if run_dir is not None and r.log_experience:
-            self.log_dir = Path(run_dir) / "replay" / f"c{self.cluster}"
-            self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.learning_energy = energy.LearningEnergy(energy.load_profiles(e.profiles), p.b,
+                                                     p.local_steps, e.member_to_ch_m,
+                                                     e.ch_to_server_m)
+        self.explorers: list = list(explorers or [])
+        self.learners: list = list(learners or [])
         self.retries: list[dict] = []
+        self._last: tuple[int, dict] | None = None  # (round, reply) of the last committed round
+
+    @property
+    def buffer(self):
+        return self.store.buffer
 
     def connect(self, explorers: list, learners: list) -> int:
-        """Wire this cluster's Explorer and Learner handles (built by fedhub.actors.topology)."""
+        """Wire this cluster's Explorer and Learner handles (when not given to the constructor)."""
         if not explorers or not learners:
             raise ValueError("a cluster head needs at least one explorer and one learner")
         self.explorers, self.learners = list(explorers), list(learners)
@@ -78,25 +87,25 @@ class ClusterHead:
 
     # ---- one round ---------------------------------------------------------------------------
 
-    def _timeout(self) -> float:
-        return self.cfg.runtime.call_timeout_s
-
     def _gather(self, calls, role: str, round_: int):
         def note(i, exc):
             self.retries.append({"round": round_, "cluster": self.cluster, "role": role, "index": i,
                                  "error": type(exc).__name__})
-        return gather(calls, self._timeout(), self.cfg.runtime.retry_attempts, note)
+        rtc = self.cfg.runtime
+        return gather(calls, rtc.call_timeout_s, rtc.retry_attempts, note)
 
-    def _collect(self, plan: RoundPlan, theta: dict, eps: float) -> tuple[dict, dict, list[dict]]:
-        """Exactly B transitions from the explorers, with the UAV id of each row."""
+    def _collect(self, plan, theta: dict, eps: float) -> tuple[dict, dict, list[dict]]:
+        """Exactly B transitions from the explorers (the plan's shares), with each row's UAV."""
         t = plan.round
-        shares = split(plan.budget, len(self.explorers))
+        budgets = plan.process_budgets()
+        if len(budgets) != len(self.explorers):
+            raise ValueError(f"round {t}: the plan splits B over {len(budgets)} explorer "
+                             f"processes, this cluster has {len(self.explorers)}")
         calls = [(lambda h=h, n=n: h.collect.remote(t, theta, eps, n))
-                 for h, n in zip(self.explorers, shares, strict=True)]
+                 for h, n in zip(self.explorers, budgets, strict=True)]
         replies = [Collected.from_wire(r) for r in self._gather(calls, "explorer", t)]
         events, tables, ends = [], [], []
-        per_proc = len(plan.explorers) // len(self.explorers)
-        for j, (rep, n) in enumerate(zip(replies, shares, strict=True)):
+        for j, (rep, n) in enumerate(zip(replies, budgets, strict=True)):
             rows = rep.transitions
             got = len(rows["action"]) if rows else 0
             if got > n:  # the budget is a ceiling: never admit more than asked
@@ -108,11 +117,12 @@ class ClusterHead:
                 events.append({"kind": "budget_shortfall", "cluster": self.cluster, "round": t,
                                "explorer": j, "asked": n, "got": got})
             if got:
-                # The plan names which UAVs explore this round; explorer j's env slots are flown
-                # by plan.explorers[j*per_proc:(j+1)*per_proc], in order (E_fly goes to them).
-                uav_of_slot = np.asarray(plan.explorers[j * per_proc:(j + 1) * per_proc], np.int64)
+                flyers = np.asarray(plan.process_explorers(j), np.int64)
+                if rows["slot"].max() >= len(flyers):
+                    raise ValueError(f"round {t}: explorer {j} returned env slot "
+                                     f"{int(rows['slot'].max())}, the plan has {len(flyers)} UAVs")
                 rows = dict(rows)
-                rows["uav"] = uav_of_slot[rows["slot"] % len(uav_of_slot)]
+                rows["uav"] = flyers[rows["slot"]]  # E_fly goes to the UAV that flew the slot
                 tables.append(rows)
             ends.append(rep.episodes)
         table = {k: np.concatenate([tb[k] for tb in tables]) for k in tables[0]} if tables else {}
@@ -121,41 +131,46 @@ class ClusterHead:
 
     def run_round(self, plan: dict, theta: dict, target: dict, eps: float, beta: float) -> dict:
         """One EC-HFRL round of this cluster (plan: a `RoundPlan` message); returns a
-        `ClusterRound` message."""
+        `ClusterRound` message. Asked again for a round it committed (the global server died
+        and re-drives it), it answers the same."""
         from fedhub import metrics
         from fedhub.rl import fedavg
 
-        plan = RoundPlan.from_wire(plan)
-        t = plan.round
+        msg = RoundPlan.from_wire(plan)
+        plan, t = msg.cluster_plan(), msg.round
+        if self._last is not None and self._last[0] == t:
+            return self._last[1]
         self.retries = []
-        table, ep, events = self._collect(plan, theta, eps)
+        events: list[dict] = []
+        if t <= self.store.last_round:  # committed before this incarnation: re-run it
+            self.store.rewind(t - 1)
+        pend = self.store.pending(t)
+        if pend is not None:
+            table, ep = pend.transitions, pend.episodes
+            events.append({"kind": "experience_reused", "cluster": self.cluster, "round": t,
+                           "transitions": int(len(table.get("action", ())))})
+        else:
+            table, ep, events = self._collect(plan, theta, eps)
         used = len(table["action"]) if table else 0
-        slots = np.zeros(0, np.int64)
-        if used:
-            slots = self.buffer.add({k: table[k] for k in self.schema if k in table})
-        if len(ep.get("episode_id", ())):
-            self.buffer.update_episodes(ep["episode_id"], ep_outcome=ep["ep_outcome"],
-                                        ep_closest=ep["ep_closest"])
+        slots = self.store.add(t, table, ep)
         # E_fly: each explorer UAV's flight energy for the transitions it delivered.
         if used:
             uavs, inv = np.unique(table["uav"], return_inverse=True)
             self.ledger.add(t, self.cluster, uavs, "fly", np.bincount(inv, weights=table["energy_fly"]))
 
         learned = len(self.buffer) >= max(1, self.cfg.protocol.learn_starts)
-        model = ucr = td_loss = indices = None
+        model = ucr = td_loss = None
+        indices = np.zeros((0, self.b), np.int64)
+        td_abs = np.zeros((0, self.b), np.float32)
         if learned:
             learners = list(plan.active_learners)
-            if len(learners) != self.K or len(set(learners)) != self.K:
-                raise ValueError(f"round {t}: plan has {len(learners)} learners "
-                                 f"({len(set(learners))} distinct), K = {self.K}")
             self.buffer.set_beta(float(beta))
             rng = np.random.default_rng([self.seed, self.cluster, t, _TAG_SAMPLE])
             s = self.buffer.sample(self.b, rng, k=self.K)
             indices = s.indices
-            shares = split(self.K, min(len(self.learners), self.K))
-            bounds = np.cumsum([0, *shares])
+            bounds = np.cumsum([0, *shares(self.K, min(len(self.learners), self.K))])
             calls = []
-            for h, lo, hi in zip(self.learners[:len(shares)], bounds[:-1], bounds[1:], strict=True):
+            for h, lo, hi in zip(self.learners[:len(bounds) - 1], bounds[:-1], bounds[1:], strict=True):
                 data = {c: s.data[c][lo:hi] for c in UPDATE_COLUMNS}
                 w = s.weights[lo:hi]
                 calls.append(lambda h=h, data=data, w=w: h.update.remote(theta, target, data, w))
@@ -163,17 +178,20 @@ class ClusterHead:
             stacked = {k: np.concatenate([r.params[k] for r in replies]) for k in theta}
             td_abs = np.concatenate([r.td_abs for r in replies])
             loss = np.concatenate([r.loss for r in replies])
-            self.buffer.update_priorities(s.indices, td_abs)
             model = fedavg.fedavg(stacked, names=[f"cluster {self.cluster} UAV {u}" for u in learners])
-            ucr, td_loss = float(metrics.ucr(s.indices)), float(np.mean(loss))
-            self.energy_model.learning_round(self.ledger, t, self.cluster, learners,
-                                             plan.cluster_head, theta)
-        if self.log_dir is not None:
-            self._log(t, plan, table, slots, indices)
+            ucr, td_loss = float(metrics.ucr(indices)), float(np.mean(loss))
+            self.learning_energy.add_round(self.ledger, t, self.cluster, learners, plan.cluster_head,
+                                           theta)
+        agreed = self.store.commit(t, {
+            "slots": slots, "indices": indices, "td_abs": np.asarray(td_abs, np.float32),
+            "active_learners": np.asarray(plan.active_learners, np.int64),
+            "explorers": np.asarray(plan.explorers, np.int64)})
+        if not agreed:
+            events.append({"kind": "rerun_mismatch", "cluster": self.cluster, "round": t})
         n_uavs = self.cfg.topology.uavs_per_cluster
         uav_energy = (self.ledger.array()[t, self.cluster].sum(-1) if t < self.ledger.shape[0]
                       else np.zeros(n_uavs))
-        return ClusterRound(
+        reply = ClusterRound(
             round=t, cluster=self.cluster, cluster_head=plan.cluster_head,
             budget=plan.budget, budget_used=int(used), buffer_size=len(self.buffer),
             active_learners=list(plan.active_learners), learned=bool(learned),
@@ -181,16 +199,8 @@ class ClusterHead:
             energy={k: float(v) for k, v in self.ledger.round_terms(t, self.cluster).items()},
             uav_energy=np.asarray(uav_energy, np.float64), events=events,
             retries=list(self.retries)).to_wire()
-
-    def _log(self, t: int, plan: RoundPlan, table: dict, slots: np.ndarray, indices) -> None:
-        """Durable experience log: this round's new transitions, their buffer slots and the K
-        minibatches' indices (UCR can be recomputed from it)."""
-        arrays = {"slots": slots, "active_learners": np.asarray(plan.active_learners, np.int64),
-                  "explorers": np.asarray(plan.explorers, np.int64),
-                  "indices": indices if indices is not None else np.zeros((0, self.b), np.int64)}
-        for k, v in (table or {}).items():
-            arrays[f"tr/{k}"] = v
-        _savez_atomic(self.log_dir / f"round-{t:06d}.npz", arrays)
+        self._last = (t, reply)
+        return reply
 
     # ---- diagnostics ---------------------------------------------------------------------------
 
@@ -217,49 +227,19 @@ class ClusterHead:
                          float(metrics.ktc(kappa_sub, td_sub)), int(len(subset)),
                          float(kappa_all.mean())).to_wire()
 
-    # ---- checkpoints -----------------------------------------------------------------------------
+    # ---- snapshots -----------------------------------------------------------------------------
 
-    def save(self, path: str) -> str:
-        """Write the replay buffer (numpy arrays only, no pickle) to `path` (.npz)."""
-        _savez_atomic(Path(path), self.buffer.state_dict())
-        return path
+    def snapshot(self) -> str | None:
+        """Write the buffer as it stands after the last committed round to the cluster's replay
+        dir (`snapshot-<round>.npz`, atomic, fsynced): a restart then replays only the log after
+        it. Returns its path (None without a log)."""
+        path = self.store.snapshot(lambda p, arrays: rundir.savez_atomic(p, arrays, fsync=True))
+        return None if path is None else str(path)
 
-    def restore(self, path: str) -> int:
-        """Load the replay buffer saved by `save`; returns its size."""
-        with np.load(path, allow_pickle=False) as z:
-            self.buffer.load_state_dict({k: z[k] for k in z.files})
-        return len(self.buffer)
+    def status(self) -> dict:
+        """The last committed round and the buffer size (tests, `fedhub ps`-style checks)."""
+        return {"last_round": self.store.last_round, "buffer_size": len(self.buffer),
+                "durable": self.store.durable, "recovered": self.store.recovered}
 
     def buffer_size(self) -> int:
         return len(self.buffer)
-
-
-class EnergyModel:
-    """The learning-side energy terms of one cluster round (E_train, E_comm, E_agg), post hoc."""
-
-    def __init__(self, cfg: Config):
-        from fedhub import energy
-
-        e, p = cfg.energy, cfg.protocol
-        self.energy = energy
-        self.profiles = energy.load_profiles(e.profiles)
-        self.b, self.local_steps = p.b, p.local_steps
-        self.d_member, self.d_server = e.member_to_ch_m, e.ch_to_server_m
-
-    def learning_round(self, ledger, t: int, cluster: int, learners: list[int], ch: int,
-                       theta: dict) -> None:
-        """E_train and E_comm for each active learner, E_agg for the CH UAV."""
-        en, compute, radio = self.energy, self.profiles.compute, self.profiles.radio
-        n_params = int(sum(v.size for v in theta.values()))
-        n_bytes = int(sum(v.nbytes for v in theta.values()))
-        learners = np.asarray(learners, np.int64)
-        ledger.add(t, cluster, learners, "train",
-                   en.train_energy(n_params, self.b, self.local_steps, compute))
-        # Each active learner sends its local model to the CH and receives the broadcast.
-        ledger.add(t, cluster, learners, "comm", en.comm_energy(n_bytes, self.d_member, radio))
-        # The CH UAV receives the K uploads, averages them, broadcasts once, and exchanges the
-        # cluster model with the global server (up and down).
-        agg = en.agg_energy(len(learners), n_params, compute, radio=radio,
-                            distances_m=np.full(len(learners), self.d_member), n_bytes=n_bytes)
-        agg += en.comm_energy(n_bytes, self.d_server, radio)
-        ledger.add(t, cluster, [int(ch)], "agg", agg)

@@ -4,31 +4,34 @@ One round (ARCHITECTURE.md §3): plan every cluster (scheduler), broadcast θ_t 
 heads (they run in parallel), θ_{t+1} = FedAvg of the cluster models, target sync every
 `target_sync` rounds, greedy evaluation on fresh seeds every E rounds, KER/KTC every D rounds.
 It returns the round's metrics rows; the driver (`fedhub.run`) writes them to the run dir.
+
+Recovery (docs/reliability.md): at the end of every round the server commits its whole state
+(θ, target, LEACH history, energy totals, evaluations and the round's result) to `state/` in
+the run dir, atomically and fsynced. Its constructor restores the newest complete commit (or
+checkpoint), so a restarted server, or a resumed run, continues after the last committed round;
+asked again for the round it committed last, it answers with the same result.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 
+from fedhub import rundir
 from fedhub.actors.messages import ClusterRound, Diagnosis, RoundPlan, RoundResult
 from fedhub.config import Config, section_of
 from fedhub.runtime import gather
 
-TERMS = ("fly", "train", "comm", "agg")
-_TAG_EVAL = 0xE7
-_TAG_BASELINE = 0xBA
+TERMS = rundir.ENERGY_TERMS
 _TAG_INIT = 0x17
 
 
 class GlobalServer:
     """Holds θ and the target network; drives the cluster heads through one round per call."""
 
-    def __init__(self, cfg: Config | dict, spec: dict):
+    def __init__(self, cfg: Config | dict, spec: dict, cluster_heads: list | None = None,
+                 run_dir: str | None = None):
         from fedhub.rl import dqn
         from fedhub.scheduler import Scheduler
 
@@ -39,19 +42,27 @@ class GlobalServer:
         self.rounds = run.rounds
         self.scheduler = Scheduler(top.clusters, top.uavs_per_cluster, top.explorer_uavs, p.budget,
                                    p.K, self.seed, leach_p=p.leach_p,
-                                   energy_aware=p.energy_aware_leach)
+                                   energy_aware=p.energy_aware_leach,
+                                   explorer_procs=top.explorer_procs)
         seed = int(np.random.default_rng([self.seed, _TAG_INIT]).integers(2**31))
         self.theta = dqn.init_params(int(spec["obs_dim"]), int(spec["n_actions"]),
                                      cfg.dqn.hidden, seed)
         self.target = {k: v.copy() for k, v in self.theta.items()}
-        self.cluster_heads: list = []
+        self.cluster_heads: list = list(cluster_heads or [])
         self.evals: list[tuple[int, float]] = []  # (round, test success rate)
         self.random_baseline: float | None = None
         self.energy_total = dict.fromkeys((*TERMS, "total"), 0.0)
         self.uav_energy = np.zeros((top.clusters, top.uavs_per_cluster))
         self.prev_heads: list[int] | None = None
-        self.last_diag: dict | None = None
         self.completed = -1  # last completed round
+        self.last_result: dict | None = None  # the RoundResult of round `completed`
+        self.run_dir = run_dir
+        self.restored_from: str | None = None
+        if run_dir is not None:
+            src = rundir.newest_global(run_dir)
+            if src is not None:
+                self.restore(str(src))
+                self.restored_from = str(src)
 
     def connect(self, cluster_heads: list) -> int:
         """Wire the cluster heads' handles (built by fedhub.actors.topology)."""
@@ -89,17 +100,19 @@ class GlobalServer:
 
     def baseline(self) -> float:
         """The random policy's test success rate, measured once by the same evaluator."""
+        from fedhub import metrics
+
         if self.random_baseline is None:
-            seed = int(np.random.default_rng([self.seed, _TAG_BASELINE]).integers(2**31))
+            seed = metrics.baseline_seed(self.seed)
             self.random_baseline = float(self._evaluate("random", seed)["success_rate"])
         return self.random_baseline
 
     def evaluate(self, t: int) -> dict:
         """Greedy global policy on fresh seeds (never used in training)."""
+        from fedhub import metrics
         from fedhub.rl import policy
 
-        seed = int(np.random.default_rng([self.seed, _TAG_EVAL, int(t)]).integers(2**31))
-        return self._evaluate(policy.greedy_policy(self.theta), seed)
+        return self._evaluate(policy.greedy_policy(self.theta), metrics.eval_seed(self.seed, t))
 
     # ---- one round ---------------------------------------------------------------------------
 
@@ -110,6 +123,11 @@ class GlobalServer:
 
         t0 = time.perf_counter()
         t = int(t)
+        if t == self.completed and self.last_result is not None:
+            return self.last_result  # a re-drive of the round committed last (a lost reply)
+        if t != self.completed + 1:
+            raise ValueError(f"round {t} asked, but the server's last completed round is "
+                             f"{self.completed}: rounds run in order")
         cfg, p = self.cfg, self.cfg.protocol
         baseline = self.baseline()
         residual = None
@@ -125,7 +143,8 @@ class GlobalServer:
         calls = [(lambda h=h, pl=pl: h.run_round.remote(RoundPlan.of(pl).to_wire(), theta, target,
                                                          eps, beta))
                  for h, pl in zip(self.cluster_heads, plans, strict=True)]
-        results = [ClusterRound.from_wire(r) for r in gather(calls, timeout, 0)]
+        attempts = cfg.runtime.retry_attempts
+        results = [ClusterRound.from_wire(r) for r in gather(calls, timeout, attempts)]
         events = []
         heads = [pl.cluster_head for pl in plans]
         if self.prev_heads is not None:
@@ -151,14 +170,11 @@ class GlobalServer:
             e = res.energy
             for k in (*TERMS, "total"):
                 self.energy_total[k] += float(e.get(k, 0.0))
-            cluster_rows.append({
-                "kind": "cluster", "round": t, "cluster": res.cluster,
-                "cluster_head": res.cluster_head, "K": p.K, "b": p.b,
-                "budget": res.budget, "budget_used": res.budget_used,
-                "buffer_size": res.buffer_size, "ucr": res.ucr, "td_loss": res.td_loss,
-                "energy": {k: float(e.get(k, 0.0)) for k in (*TERMS, "total")}, "t": now,
-                "active_learners": res.active_learners, "explorers": list(pl.explorers),
-            })
+            cluster_rows.append(rundir.ClusterRow(
+                round=t, cluster=res.cluster, cluster_head=res.cluster_head, K=p.K, b=p.b,
+                budget=res.budget, budget_used=res.budget_used, buffer_size=res.buffer_size,
+                ucr=res.ucr, td_loss=res.td_loss, energy=rundir.energy(e), t=now,
+                active_learners=list(res.active_learners), explorers=list(pl.explorers)).to_row())
         self.completed = t
         last = t == self.rounds - 1
         success = None
@@ -172,54 +188,43 @@ class GlobalServer:
             stage = self.stage()
             theta, target = self.theta, self.target
             dcalls = [(lambda h=h: h.diagnose.remote(t, theta, target, stage)) for h in self.cluster_heads]
-            diags = [Diagnosis.from_wire(x) for x in gather(dcalls, timeout, 0)]
+            diags = [Diagnosis.from_wire(x) for x in gather(dcalls, timeout, attempts)]
             kers = [x.ker for x in diags if x.ker is not None]
             ktcs = [x.ktc for x in diags if x.ktc is not None and np.isfinite(x.ktc)]
             ker = float(np.mean(kers)) if kers else None
             ktc = float(np.mean(ktcs)) if ktcs else None
-        glob = {
-            "kind": "global", "round": t, "rounds_total": self.rounds,
-            "round_time_s": time.perf_counter() - t0, "success_rate": success,
-            "random_baseline": baseline, "ker": ker, "ktc": ktc, "stage": self.stage(),
-            "epsilon": eps, "energy_total": dict(self.energy_total), "t": time.time(),
-        }
-        return RoundResult(cluster_rows, glob, events, [x.row() for x in diags]).to_wire()
+        glob = rundir.GlobalRow(
+            round=t, rounds_total=self.rounds, round_time_s=time.perf_counter() - t0,
+            success_rate=success, random_baseline=baseline, ker=ker, ktc=ktc, stage=self.stage(),
+            epsilon=eps, energy_total=rundir.energy(self.energy_total), t=time.time()).to_row()
+        result = RoundResult(cluster_rows, glob, events, [x.row() for x in diags]).to_wire()
+        self.last_result = rundir.finite(result)
+        if self.run_dir is not None and cfg.replay.log_experience:
+            # The round's commit: a restart continues after it. (Without the experience log the
+            # cluster heads can only go back to a checkpoint, so the server does too.)
+            self.save(str(rundir.state_dir(self.run_dir)))
+        return self.last_result
 
-    # ---- summary and checkpoints -----------------------------------------------------------------
+    # ---- checkpoints -----------------------------------------------------------------
 
-    def summary(self) -> dict:
-        """Figures for summary.json."""
-        srs = [sr for _, sr in self.evals]
-        return {"rounds": self.completed + 1, "rounds_total": self.rounds,
-                "final_success_rate": srs[-1] if srs else None,
-                "best_success_rate": max(srs) if srs else None,
-                "random_baseline": self.random_baseline,
-                "evaluations": [{"round": r, "success_rate": s} for r, s in self.evals],
-                "energy_total": dict(self.energy_total)}
+    def state_dict(self) -> dict:
+        """The server's state besides θ and the target, as JSON-ready data."""
+        sched = self.scheduler.state_dict()
+        return {"completed": self.completed, "evals": self.evals,
+                "random_baseline": self.random_baseline, "energy_total": self.energy_total,
+                "prev_heads": self.prev_heads, "uav_energy": self.uav_energy.tolist(),
+                "scheduler": {**sched, "cluster_heads": np.asarray(sched["cluster_heads"]).tolist()},
+                "last_result": self.last_result}
 
     def save(self, directory: str) -> dict:
-        """Write θ, the target and the server's state to `directory` (npz + JSON, no pickle)."""
-        d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
-        np.savez(d / "global.npz", **{f"theta/{k}": v for k, v in self.theta.items()},
-                 **{f"target/{k}": v for k, v in self.target.items()})
-        sched = self.scheduler.state_dict()
-        state = {"completed": self.completed, "evals": self.evals, "random_baseline": self.random_baseline,
-                 "energy_total": self.energy_total, "prev_heads": self.prev_heads,
-                 "uav_energy": self.uav_energy.tolist(),
-                 "scheduler": {**sched, "cluster_heads": np.asarray(sched["cluster_heads"]).tolist()}}
-        tmp = d / "global.json.tmp"
-        tmp.write_text(json.dumps(state))
-        os.replace(tmp, d / "global.json")
+        """Write θ, the target and the server's state to `directory` (`rundir.write_global`:
+        npz + JSON + manifest, atomic and fsynced, no pickle)."""
+        rundir.write_global(directory, self.theta, self.target, rundir.finite(self.state_dict()))
         return {"round": self.completed}
 
     def restore(self, directory: str) -> int:
         """Load what `save` wrote; returns the last completed round."""
-        d = Path(directory)
-        with np.load(d / "global.npz", allow_pickle=False) as z:
-            self.theta = {k[6:]: z[k] for k in z.files if k.startswith("theta/")}
-            self.target = {k[7:]: z[k] for k in z.files if k.startswith("target/")}
-        state = json.loads((d / "global.json").read_text())
+        self.theta, self.target, state = rundir.read_global(directory)
         self.completed = int(state["completed"])
         self.evals = [(int(r), float(s)) for r, s in state["evals"]]
         self.random_baseline = state["random_baseline"]
@@ -229,7 +234,12 @@ class GlobalServer:
         sched = dict(state["scheduler"])
         sched["cluster_heads"] = np.asarray(sched["cluster_heads"], dtype=np.int64)
         self.scheduler.load_state_dict(sched)
+        self.last_result = state.get("last_result")
         return self.completed
+
+    def status(self) -> dict:
+        """The last completed round, and where the state came from (None: a fresh start)."""
+        return {"completed": self.completed, "restored_from": self.restored_from}
 
     def params(self) -> dict:
         return self.theta

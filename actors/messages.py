@@ -57,12 +57,22 @@ class RoundPlan(_Message):
     """the K active learners (sorted)"""
     cluster_head: int
     """the LEACH-elected UAV that aggregates (pays E_agg)"""
+    explorer_procs: int = 1
+    """Explorer processes flying the explorers (`ClusterPlan.process_explorers`)"""
 
     @classmethod
     def of(cls, plan) -> RoundPlan:
         """From a `fedhub.scheduler.ClusterPlan`."""
         return cls(int(plan.round), int(plan.cluster), [int(u) for u in plan.explorers],
-                   int(plan.budget), [int(u) for u in plan.active_learners], int(plan.cluster_head))
+                   int(plan.budget), [int(u) for u in plan.active_learners], int(plan.cluster_head),
+                   int(plan.explorer_procs))
+
+    def cluster_plan(self):
+        """Back to the scheduler's `ClusterPlan` (its rules: budget shares, who flies which slot)."""
+        from fedhub.scheduler import ClusterPlan
+
+        return ClusterPlan(self.round, self.cluster, tuple(self.explorers), self.budget,
+                           tuple(self.active_learners), self.cluster_head, self.explorer_procs)
 
 
 @dataclass

@@ -90,14 +90,19 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
                          args=(spec["obs_dim"], spec["n_actions"], wire["dqn"]),
                          restart=restart, labels={"role": "learner", "cluster": str(c)})
             for i in range(top.learner_procs)])
-    # The cluster heads and the server hold the run's state (replay, θ): a restart would lose it,
-    # so they are not restarted; the driver resumes from the last checkpoint instead.
+    # The cluster heads and the server hold the run's state (replay, θ). They rebuild it from the
+    # run dir in their constructors (experience log; per-round commit), so they are restarted in
+    # place like the others, and get their peers' handles as constructor arguments (a restart
+    # reruns the constructor with them). Without a run dir (or with the experience log off) a
+    # restart would lose that state: then they are never restarted and their death ends the run.
     no_restart = rt.Restart(intensity=0)
-    heads = [system.spawn(ClusterHead, name=f"cluster-head-c{c}", args=(c, wire, spec, run_dir),
-                          restart=no_restart, labels={"role": "cluster_head", "cluster": str(c)})
+    durable_heads = run_dir is not None and cfg.replay.log_experience
+    heads = [system.spawn(ClusterHead, name=f"cluster-head-c{c}",
+                          args=(c, wire, spec, run_dir, explorers[c], learners[c]),
+                          restart=restart if durable_heads else no_restart,
+                          labels={"role": "cluster_head", "cluster": str(c)})
              for c in range(n_clusters)]
-    server = system.spawn(GlobalServer, name="global-server", args=(wire, spec), restart=no_restart,
+    server = system.spawn(GlobalServer, name="global-server", args=(wire, spec, heads, run_dir),
+                          restart=restart if durable_heads else no_restart,
                           labels={"role": "global_server", "cluster": ""})
-    rt.get([h.connect.remote(explorers[c], learners[c]) for c, h in enumerate(heads)], timeout=timeout)
-    rt.get(server.connect.remote(heads), timeout=timeout)
     return Topology(server, heads, explorers, learners, spec)

@@ -14,7 +14,7 @@ from fedhub import __version__
 
 # Order is the order shown by `fedhub --help`.
 COMMANDS = ("up", "monitor", "ps", "init", "validate", "schema", "plot", "render", "export", "eval",
-            "keys")
+            "verify", "chaos", "keys")
 
 
 def _load(name: str):

@@ -32,6 +32,7 @@ __all__ = [
     "TERMS",
     "ComputeProfile",
     "EnergyLedger",
+    "LearningEnergy",
     "EnergyProfileError",
     "FirstOrderRadio",
     "Profiles",
@@ -592,3 +593,35 @@ class EnergyLedger:
         self._e = np.zeros((max(16, r), max(1, c), max(1, u), len(TERMS)))
         self._e[:r, :c, :u] = e
         self._extent = [r, c, u]
+
+
+class LearningEnergy:
+    """The learning-side energy terms of one cluster round (E_train, E_comm, E_agg), post hoc.
+
+    `profiles`: a `Profiles` (compute + radio); `b`, `local_steps`: the round's minibatch size and
+    local gradient steps; `member_to_ch_m`, `ch_to_server_m`: link distances in metres.
+    """
+
+    def __init__(self, profiles, b: int, local_steps: int, member_to_ch_m: float,
+                 ch_to_server_m: float):
+        self.profiles = profiles
+        self.b, self.local_steps = int(b), int(local_steps)
+        self.d_member, self.d_server = float(member_to_ch_m), float(ch_to_server_m)
+
+    def add_round(self, ledger: EnergyLedger, t: int, cluster: int, learners, ch: int,
+                  theta: dict) -> None:
+        """E_train and E_comm for each active learner, E_agg for the CH UAV, into `ledger`."""
+        compute, radio = self.profiles.compute, self.profiles.radio
+        n_params = int(sum(v.size for v in theta.values()))
+        n_bytes = int(sum(v.nbytes for v in theta.values()))
+        learners = np.asarray(learners, np.int64)
+        ledger.add(t, cluster, learners, "train",
+                   train_energy(n_params, self.b, self.local_steps, compute))
+        # Each active learner sends its local model to the CH and receives the broadcast.
+        ledger.add(t, cluster, learners, "comm", comm_energy(n_bytes, self.d_member, radio))
+        # The CH UAV receives the K uploads, averages them, broadcasts once, and exchanges the
+        # cluster model with the global server (up and down).
+        agg = agg_energy(len(learners), n_params, compute, radio=radio,
+                         distances_m=np.full(len(learners), self.d_member), n_bytes=n_bytes)
+        agg += comm_energy(n_bytes, self.d_server, radio)
+        ledger.add(t, cluster, [int(ch)], "agg", agg)

@@ -16,9 +16,9 @@ Round protocol (t = the round a cluster head is asked to run):
 - `store.rewind(t - 1)`: rebuild the buffer as it was after round t - 1 (for a re-run of round
   t, which then finds its transitions pending and its commit already logged).
 
-Transition ids: `episode_id` (unique per explorer incarnation, it packs the explorer's uid) and
-`t` (the step in the episode) identify a transition; `fedhub verify` checks that no id is logged
-twice.
+Transition ids: `episode_id` (unique per explorer incarnation: it packs the explorer's uid and
+the round the incarnation started), `slot` (the UAV's env slot) and `t` (the step in the
+episode) identify a transition; `fedhub verify` checks that no id is logged twice.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 
 from fedhub import explog
 
-__all__ = ["ExperienceStore", "LOG_NAME", "RoundLog", "read_rounds"]
+__all__ = ["ExperienceStore", "LOG_NAME", "RoundLog", "load_round", "read_rounds"]
 
 LOG_NAME = "experience.log"
 SNAPSHOTS_KEPT = 2
@@ -71,14 +71,28 @@ def read_rounds(directory: str | os.PathLike) -> Iterator[RoundLog]:
         yield rounds[t]
 
 
+def load_round(directory: str | os.PathLike, t: int) -> dict[str, np.ndarray]:
+    """Round t of a cluster's log as one flat table: the commit's arrays (`slots`, `indices`
+    [K, b], `td_abs`, `active_learners`, `explorers`) and the transitions as `tr/<column>`."""
+    for r in read_rounds(directory):
+        if r.round == int(t):
+            return {**(r.commit or {}), **{f"tr/{k}": v for k, v in r.transitions.items()}}
+    raise KeyError(f"round {t} is not in the experience log of {directory}")
+
+
 class ExperienceStore:
-    """The buffer (from `make_buffer()`) and its log in `directory` (None: no log, no recovery)."""
+    """The buffer (from `make_buffer()`) and its log in `directory` (None: nothing on disk).
+
+    `log=False` keeps only the snapshots in `directory` (no experience log): the buffer can then
+    be rebuilt only as of a round that has a snapshot (a checkpoint), not in place after a crash.
+    """
 
     def __init__(self, make_buffer: Callable[[], object], directory: str | os.PathLike | None,
-                 fsync: bool = True):
+                 fsync: bool = True, log: bool = True):
         self.make_buffer = make_buffer
         self.buffer = make_buffer()
         self.dir = Path(directory) if directory is not None else None
+        self.log = bool(log) and self.dir is not None
         self.fsync = fsync
         self.last_round = -1  # last committed round applied to the buffer
         self._log: explog.ExperienceLog | None = None
@@ -88,7 +102,8 @@ class ExperienceStore:
 
     @property
     def durable(self) -> bool:
-        return self.dir is not None
+        """Whether the buffer can be rebuilt after any round (the log is kept)."""
+        return self.log
 
     # ---- opening and rebuilding ------------------------------------------------------------------
 
@@ -99,6 +114,11 @@ class ExperienceStore:
         if self.dir is None:
             return {"last_round": -1}
         self.dir.mkdir(parents=True, exist_ok=True)
+        if not self.log:
+            snap = self._load_snapshot(None)
+            self.last_round = -1 if snap is None else snap
+            self.recovered = {"last_round": self.last_round, "snapshot": snap}
+            return self.recovered
         self._log = explog.ExperienceLog(self.dir / LOG_NAME, fsync=self.fsync)
         info = self._rebuild(None)
         info["truncated_bytes"] = self._log.truncated_bytes
@@ -107,7 +127,16 @@ class ExperienceStore:
 
     def rewind(self, upto: int) -> dict:
         """Rebuild the buffer as it stood after round `upto` (for a re-run of round upto + 1)."""
-        return self._rebuild(int(upto))
+        upto = int(upto)
+        if self.log:
+            return self._rebuild(upto)
+        snap = self._load_snapshot(upto) if self.dir is not None else None
+        if snap != upto and upto >= 0:
+            raise ValueError(f"cannot rebuild the buffer as of round {upto}: there is no experience "
+                             f"log (replay.log_experience is false) and no snapshot of that round")
+        self.last_round = upto
+        self._pending = self._logged_commit = None
+        return {"last_round": upto, "snapshot": snap}
 
     def _rebuild(self, upto: int | None) -> dict:
         rounds = [r for r in read_rounds(self.dir) if upto is None or r.round <= upto + 1]
@@ -137,11 +166,12 @@ class ExperienceStore:
                 continue
         return sorted(out)
 
-    def _load_snapshot(self, upto: int) -> int | None:
-        """Load the newest readable snapshot of a round <= upto into a fresh buffer; its round."""
+    def _load_snapshot(self, upto: int | None) -> int | None:
+        """Load the newest readable snapshot of a round <= upto (None: any) into a fresh buffer;
+        its round."""
         self.buffer = self.make_buffer()
         for rnd, path in reversed(self._snapshots()):
-            if rnd > upto:
+            if upto is not None and rnd > upto:
                 continue
             try:
                 with np.load(path, allow_pickle=False) as z:

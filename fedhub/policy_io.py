@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from fedhub import rundir
 from fedhub.rl import policy as rl_policy
 
 FORMAT = "fedhub.policy/1"
@@ -133,26 +134,20 @@ class Policy:
 
 
 def is_run_dir(path: str | os.PathLike) -> bool:
-    return (Path(path) / "config.yaml").is_file()
+    return (Path(path) / rundir.CONFIG).is_file()
 
 
 def checkpoint_dir(run_dir: str | os.PathLike, round: int | None = None) -> Path:
     """The checkpoint folder of a run: the latest, or the one after `round` rounds (1-based)."""
     run_dir = Path(run_dir)
-    root = run_dir / "checkpoints"
-    kept = sorted(p for p in root.glob("round-*") if (p / "global.npz").is_file())
+    kept = [p for p in rundir.list_checkpoints(run_dir) if not rundir.check_manifest(p)]
     if round is None:
-        latest = root / "latest.json"
-        if latest.is_file():
-            d = root / json.loads(latest.read_text())["dir"]
-            if (d / "global.npz").is_file():
-                return d
         if kept:
             return kept[-1]
-        raise PolicyError(f"{run_dir} has no checkpoint yet (checkpoints/round-*/global.npz)")
-    want = root / f"round-{int(round) - 1:06d}"
-    if not (want / "global.npz").is_file():
-        have = ", ".join(str(int(p.name[6:]) + 1) for p in kept) or "none"
+        raise PolicyError(f"{run_dir} has no complete checkpoint yet")
+    want = rundir.checkpoint_dir(run_dir, int(round) - 1)
+    if want not in kept:
+        have = ", ".join(str(rundir.checkpoint_round(p) + 1) for p in kept) or "none"
         raise PolicyError(f"{run_dir}: no checkpoint after round {round} (kept: {have}; "
                           f"a run keeps its last few, every run.checkpoint_every rounds)")
     return want
@@ -162,17 +157,12 @@ def config_hash(run_dir: str | os.PathLike) -> str:
     """sha256 of a run's resolved config.yaml, canonicalised (key order and layout ignored)."""
     import yaml
 
-    data = yaml.safe_load((Path(run_dir) / "config.yaml").read_text()) or {}
+    data = yaml.safe_load((Path(run_dir) / rundir.CONFIG).read_text()) or {}
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
     return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
 
 
-def _read_theta(npz: Path) -> Params:
-    with np.load(npz, allow_pickle=False) as z:
-        theta = {k[len("theta/"):]: z[k] for k in z.files if k.startswith("theta/")}
-        if not theta:  # a plain .npz of Params
-            theta = {k: z[k] for k in z.files}
-    return theta
+_read_theta = rundir.read_theta
 
 
 def _checkpoint_meta(run_dir: Path, ckpt: Path, params: Params) -> dict:
@@ -181,11 +171,11 @@ def _checkpoint_meta(run_dir: Path, ckpt: Path, params: Params) -> dict:
 
     from fedhub import envs, metrics
 
-    cfg = yaml.safe_load((run_dir / "config.yaml").read_text()) or {}
+    cfg = yaml.safe_load((run_dir / rundir.CONFIG).read_text()) or {}
     env, run, proto = cfg.get("env", {}), cfg.get("run", {}), cfg.get("protocol", {})
-    t = int(ckpt.name[len("round-"):])
+    t = rundir.checkpoint_round(ckpt)
     success = None
-    state = ckpt / "global.json"
+    state = ckpt / rundir.GLOBAL_STATE
     if state.is_file():
         for r, sr in json.loads(state.read_text()).get("evals", []):
             if int(r) == t:
@@ -232,14 +222,14 @@ def load_policy(path: str | os.PathLike, round: int | None = None) -> Policy:
     if p.is_dir():
         if is_run_dir(p):
             ckpt = checkpoint_dir(p, round)
-        elif (p / "global.npz").is_file():
+        elif (p / rundir.GLOBAL_NPZ).is_file():
             ckpt = p
         else:
             raise PolicyError(f"{p} is neither a run dir (config.yaml) nor a checkpoint dir "
                               "(global.npz)")
         return _from_checkpoint(ckpt)
     if p.suffix == ".npz":
-        if p.name == "global.npz":
+        if p.name == rundir.GLOBAL_NPZ:
             return _from_checkpoint(p.parent)
         try:
             params = _read_theta(p)
@@ -250,10 +240,10 @@ def load_policy(path: str | os.PathLike, round: int | None = None) -> Policy:
 
 
 def _from_checkpoint(ckpt: Path) -> Policy:
-    params = _read_theta(ckpt / "global.npz")
+    params = _read_theta(ckpt / rundir.GLOBAL_NPZ)
     run_dir = ckpt.parent.parent
     if not is_run_dir(run_dir):
-        return Policy(params, {"source": str(ckpt), "round": int(ckpt.name[6:]) if
+        return Policy(params, {"source": str(ckpt), "round": rundir.checkpoint_round(ckpt) if
                                ckpt.name.startswith("round-") else None})
     try:
         return Policy(params, _checkpoint_meta(run_dir, ckpt, params))

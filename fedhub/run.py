@@ -1,14 +1,10 @@
 """The driver of a training job: run dir, actor system, rounds, checkpoints, resume, summary.
 
 The process that calls `train` is the supervisor (it owns `rt.init`). Per round it asks the
-GlobalServer for one EC-HFRL round and writes what comes back to the run dir (ARCHITECTURE.md §5,
-formats in docs/internals.md "Run directory"):
-
-    runs/<name>/config.yaml       resolved config        metrics.jsonl   cluster + global rows
-    events.jsonl, actors.json     (runtime + our kinds)   diagnostics.jsonl  KER/KTC per cluster
-    checkpoints/round-<t>/        θ, target, replay, state (npz + JSON, no pickle); latest.json
-    replay/c<c>/round-<t>.npz     durable experience log: new transitions, slots, sampled indices
-    summary.json                  at the end and on a graceful stop
+GlobalServer for one EC-HFRL round and writes what comes back to the run dir through
+`fedhub.rundir`, which owns the format (file names, row types, writer, atomic writes; also
+docs/internals.md "Run directory"). The summary is derived from the rows written
+(`rundir.summarise`), at the end, on a graceful stop and on a failure alike.
 
 A stop request (Ctrl-C, SIGTERM, the monitor's 'q') lets the current round finish, writes a
 checkpoint and stops every actor; a second request abandons the round.
@@ -17,15 +13,14 @@ checkpoint and stops every actor; a second request abandons the round.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import shutil
 import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from fedhub import config as config_mod
+from fedhub import rundir
 
 CHECKPOINTS_KEPT = 2
 
@@ -75,71 +70,7 @@ def new_run_dir(cfg: config_mod.Config, run_dir: str | os.PathLike | None = None
     raise RunError(f"no free run dir name under {str(root)!r} for {base!r}")
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
-    """The directory of the newest complete checkpoint of a run, or None."""
-    p = Path(run_dir) / "checkpoints" / "latest.json"
-    if not p.exists():
-        return None
-    rec = json.loads(p.read_text())
-    d = Path(run_dir) / "checkpoints" / rec["dir"]
-    return d if d.exists() else None
-
-
-def _truncate_jsonl(path: Path, keep: Callable[[dict], bool]) -> None:
-    """Drop rows written after the checkpoint we resume from (they will be produced again)."""
-    if not path.exists():
-        return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a torn last line from a crash
-        if keep(row):
-            kept.append(line)
-    _atomic_write(path, "".join(x + "\n" for x in kept))
-
-
-class _Jsonl:
-    """Append-only JSON-lines file, one flushed line per row (readers tail it live)."""
-
-    def __init__(self, path: Path):
-        self.f = open(path, "a", buffering=1)  # noqa: SIM115 - closed in close()
-
-    def write(self, row: dict) -> None:
-        self.f.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
-
-    def close(self) -> None:
-        self.f.close()
-
-
-def _json_default(x):
-    import numpy as np
-
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
-
-
-def _finite(x):
-    """JSON has no NaN: non-finite floats become null."""
-    import math
-
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_finite(v) for v in x]
-    return x
+latest_checkpoint = rundir.latest_checkpoint
 
 
 # ---------------------------------------------------------------------------------------------
@@ -192,10 +123,33 @@ def _init_system(run_dir: Path, cfg: config_mod.Config):
                    threads_per_actor=r.torch_threads)
 
 
+def resume_point(cfg: config_mod.Config, run_dir: str | os.PathLike) -> dict:
+    """Where a run continues: the newest complete global state (per-round commit or checkpoint)
+    and the rows already written. Raises `RunError` naming the damaged files when the run dir
+    has progress that cannot be continued; `finished` says the run has nothing left to do."""
+    run_dir = Path(run_dir)
+    src = rundir.newest_global(run_dir)
+    completed = rundir.global_round(src) if src is not None else -1
+    last = rundir.last_row(run_dir / rundir.METRICS, "global")
+    rows_done = int(last["round"]) if last else -1
+    if src is None and (rows_done >= 0 or rundir.damaged_globals(run_dir)):
+        damaged = rundir.damaged_globals(run_dir) or ["no global state was ever committed"]
+        raise RunError(f"cannot resume {str(run_dir)!r}: it has {rows_done + 1} rounds of rows but "
+                       f"no complete global state to continue from: {'; '.join(damaged)}")
+    if rows_done < completed - 1:
+        raise RunError(f"cannot resume {str(run_dir)!r}: {rundir.METRICS} ends at round "
+                       f"{rows_done + 1} but the state is at round {completed + 1}: rows are "
+                       f"missing that cannot be regenerated (is {rundir.METRICS} damaged?)")
+    return {"source": src, "completed": completed, "rows_done": rows_done,
+            "finished": completed >= cfg.run.rounds - 1 and rows_done >= completed,
+            "damaged": rundir.damaged_globals(run_dir)}
+
+
 def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = False,
           stop: StopSignal | threading.Event | None = None, on_round: Callable[[RoundReport], None] | None = None,
           on_dispatch: Callable[[int, object, object], None] | None = None,
-          log: Callable[[str], None] | None = None, trackers: Sequence = ()) -> dict:
+          log: Callable[[str], None] | None = None, trackers: Sequence = (),
+          chaos: str | None = None) -> dict:
     """Run (or resume) the job in `run_dir` (which must exist); returns the summary.
 
     `stop`: a `StopSignal` (or an Event): once set, the round in flight finishes, a checkpoint is
@@ -204,150 +158,211 @@ def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = 
     `on_dispatch(round, system, topology)`: called right after a round was sent (fault injection).
     `trackers`: `fedhub.tracking` backends (`tracking.from_config`); each gets `log_round(report)`
     after every round, before `on_round`; the caller closes them.
+    `chaos`: a `fedhub.chaos` spec (e.g. "kill=1/s,roles=all") injected while the rounds run.
+
+    One job per run dir: `rundir.RunDirLocked` if another process holds it. A run whose actors
+    die is continued in place (the actors rebuild their state from the run dir); `resume`
+    continues a stopped run from its newest complete state, and on a finished run returns its
+    summary without starting any actor (`summary["already_finished"]`).
     """
+    run_dir = Path(run_dir)
+    with rundir.RunDirLock(run_dir):
+        return _train_locked(cfg, run_dir, resume=resume, stop=stop, on_round=on_round,
+                             on_dispatch=on_dispatch, log=log or (lambda msg: None),
+                             trackers=trackers, chaos=chaos)
+
+
+def _train_locked(cfg, run_dir: Path, *, resume, stop, on_round, on_dispatch, log, trackers,
+                  chaos) -> dict:
+    from fedhub import chaos as chaos_mod
     from fedhub import runtime as rt
     from fedhub.actors import topology
     from fedhub.actors.messages import RoundResult
 
-    run_dir = Path(run_dir)
     if stop is None:
         stop = StopSignal()
     elif isinstance(stop, threading.Event):
         stop = StopSignal(stop)
-    log = log or (lambda msg: None)
     t_start = time.time()
-    cfgd = config_mod.to_dict(cfg)
     rounds = cfg.run.rounds
+    spec = chaos_mod.parse_spec(chaos) if chaos else None
+    point = resume_point(cfg, run_dir) if resume else None
+    if point is not None:
+        for problem in point["damaged"]:
+            log(f"skipping an incomplete or damaged state: {problem}")
+        if point["finished"]:
+            summ = rundir.read_summary(run_dir)
+            if summ is None or summ.get("stopped"):
+                s2 = rundir.summary_from_metrics(run_dir, rounds)
+                _finish(s2, cfg, False, (summ or {}).get("wall_time_s") or 0.0,
+                        point["completed"])
+                rundir.atomic_write_json(run_dir / rundir.SUMMARY, s2, indent=2)
+                summ = s2.to_dict()
+            return {**summ, "already_finished": True}
     # On resume too: overrides of this session (e.g. more rounds) become the run's config.
-    _atomic_write(run_dir / "config.yaml", config_mod.dump(cfg))
-    (run_dir / "checkpoints").mkdir(exist_ok=True)
-    start, prior_wall = 0, 0.0
-    ckpt = latest_checkpoint(run_dir) if resume else None
-    if resume:
-        if ckpt is None:
-            log("no checkpoint found: starting from round 0")
-        (run_dir / "summary.json").unlink(missing_ok=True)
+    rundir.atomic_write_text(run_dir / rundir.CONFIG, config_mod.dump(cfg))
+    rundir.checkpoints_dir(run_dir).mkdir(exist_ok=True)
+    prior_wall = 0.0
+    if point is not None:
+        if point["source"] is None:
+            log("nothing to continue from: starting from the first round")
+        ck = rundir.latest_checkpoint(run_dir)
+        if ck is not None and (ck / rundir.DRIVER).exists():
+            prior_wall = float(rundir.read_driver_state(ck).get("wall_time_s", 0.0))
+        (run_dir / rundir.SUMMARY).unlink(missing_ok=True)
     with _init_system(run_dir, cfg) as system:
+        src = point["source"] if point else None
         system.emit("run_started", supervisor_pid=os.getpid(), run=cfg.run.name, mode=cfg.runtime.mode,
-                    rounds=rounds, resumed_from=None if ckpt is None else ckpt.name)
-        topo = topology.build(system, cfgd, str(run_dir), timeout=cfg.runtime.call_timeout_s)
-        gs, heads = topo.global_server, topo.cluster_heads
+                    rounds=rounds, resumed_from=None if src is None else str(src.relative_to(run_dir)))
         timeout = cfg.runtime.call_timeout_s
-        if ckpt is not None:
-            done = rt.get(gs.restore.remote(str(ckpt)), timeout=timeout)
-            rt.get([h.restore.remote(str(ckpt / f"cluster-{c}.npz")) for c, h in enumerate(heads)],
-                   timeout=timeout)
-            drv = json.loads((ckpt / "driver.json").read_text())
-            prior_wall = float(drv.get("wall_time_s", 0.0))
-            start = done + 1
-        for name in ("metrics.jsonl", "diagnostics.jsonl"):
-            _truncate_jsonl(run_dir / name, lambda row, s=start: int(row.get("round", -1)) < s)
-        metrics = _Jsonl(run_dir / "metrics.jsonl")
-        diagnostics = _Jsonl(run_dir / "diagnostics.jsonl")
+        topo = topology.build(system, cfg, str(run_dir), timeout=timeout)
+        gs, heads = topo.global_server, topo.cluster_heads
+        attempts = 1 + cfg.runtime.restart_intensity  # a restart budget's worth of re-sends
+
+        def ask(make_call):
+            """A call that survives the death (and restart) of its actor."""
+            return rt.retry(make_call, timeout=timeout * attempts, attempts=attempts)
+
+        status = ask(lambda: gs.status.remote())
+        start = int(status["completed"]) + 1
+        # Rows after the state we continue from are produced again (truncated); the rows of the
+        # round the state holds may be missing (the supervisor died between the server's commit
+        # and writing them): the server kept that round's result.
+        for name in (rundir.METRICS, rundir.DIAGNOSTICS):
+            rundir.truncate_rows(run_dir / name, start)
+        metrics = rundir.JsonlWriter(run_dir / rundir.METRICS)
+        diagnostics = rundir.JsonlWriter(run_dir / rundir.DIAGNOSTICS)
         completed = start - 1
         stopped = False
-        last_ckpt = completed if ckpt is not None else None
+        last_ckpt = None
+        ck = rundir.latest_checkpoint(run_dir)
+        if ck is not None:
+            last_ckpt = rundir.checkpoint_round(ck)
+
+        def write_result(res, t: int) -> None:
+            nonlocal completed
+            for row in res.clusters:
+                metrics.write(row)
+            metrics.write(res.global_row)
+            for row in res.diagnostics:
+                diagnostics.write(row)
+            for ev in res.events:
+                ev = dict(ev)
+                system.emit(ev.pop("kind"), **rundir.finite(ev))
+            completed = t
+            report = RoundReport(t, rounds, res.global_row, res.clusters, res.events)
+            for tracker in trackers:
+                tracker.log_round(report)
+            if on_round is not None:
+                on_round(report)
+
+        if point is not None and point["rows_done"] == start - 2 and start >= 1:
+            res = RoundResult.from_wire(ask(lambda: gs.run_round.remote(start - 1)))
+            write_result(res, start - 1)
 
         def checkpoint(t: int) -> None:
             nonlocal last_ckpt
-            d = run_dir / "checkpoints" / f"round-{t:06d}"
+            d = rundir.checkpoint_dir(run_dir, t)
             d.mkdir(parents=True, exist_ok=True)
-            rt.get(gs.save.remote(str(d)), timeout=timeout)
-            rt.get([h.save.remote(str(d / f"cluster-{c}.npz")) for c, h in enumerate(heads)],
-                   timeout=timeout)
-            _atomic_write(d / "driver.json", json.dumps(
-                {"round": t, "wall_time_s": prior_wall + time.time() - t_start}))
-            _atomic_write(run_dir / "checkpoints" / "latest.json", json.dumps({"round": t, "dir": d.name}))
-            for old in sorted((run_dir / "checkpoints").glob("round-*"))[:-CHECKPOINTS_KEPT]:
-                shutil.rmtree(old, ignore_errors=True)
+            for h in heads:
+                ask(lambda h=h: h.snapshot.remote())
+            ask(lambda: gs.save.remote(str(d)))
+            rundir.write_driver_state(d, t, prior_wall + time.time() - t_start)
+            rundir.write_manifest(d, (rundir.GLOBAL_NPZ, rundir.GLOBAL_STATE, rundir.DRIVER))
+            rundir.mark_latest(run_dir, d, t, keep=CHECKPOINTS_KEPT)
             last_ckpt = t
             system.emit("checkpoint", round=t, path=str(d.relative_to(run_dir)))
 
+        injector = None
+        if spec is not None:
+            injector = chaos_mod.Injector(spec, lambda: _chaos_targets(system),
+                                          lambda kind, **f: system.emit(kind, **f)).start()
         abandoned = False
         try:
             for t in range(start, rounds):
                 if stop.is_set():
                     stopped = True
                     break
-                fut = gs.run_round.remote(t)
-                if on_dispatch is not None:
-                    on_dispatch(t, system, topo)
-                wire = _wait_round(rt, fut, stop, timeout * (2 + cfg.runtime.retry_attempts), log)
+                wire = _drive_round(rt, system, gs, t, stop, timeout, attempts, log,
+                                    lambda t=t: on_dispatch(t, system, topo) if on_dispatch else None)
                 if wire is None:  # abandoned by a second stop request
                     stopped = abandoned = True
                     break
-                res = RoundResult.from_wire(wire)
-                for row in res.clusters:
-                    metrics.write(_finite(row))
-                metrics.write(_finite(res.global_row))
-                for row in res.diagnostics:
-                    diagnostics.write(_finite(row))
-                for ev in res.events:
-                    ev = dict(ev)
-                    system.emit(ev.pop("kind"), **_finite(ev))
-                completed = t
-                report = RoundReport(t, rounds, res.global_row, res.clusters, res.events)
-                for tracker in trackers:
-                    tracker.log_round(report)
-                if on_round is not None:
-                    on_round(report)
+                write_result(RoundResult.from_wire(wire), t)
                 if (t + 1) % cfg.run.checkpoint_every == 0 or t == rounds - 1:
                     checkpoint(t)
+            if injector is not None:
+                injector.stop()
             if stop.is_set() and completed < rounds - 1:
                 stopped = True
-            if abandoned:
-                # The server is still busy with the abandoned round: keep the last checkpoint
-                # (resume truncates the rows after it) and summarise from the rows written.
-                metrics.close()
-                summary = summary_from_metrics(run_dir / "metrics.jsonl", rounds)
-            else:
-                if stopped and completed >= 0 and last_ckpt != completed:
-                    checkpoint(completed)
-                summary = rt.get(gs.summary.remote(), timeout=timeout)
+            if not abandoned and stopped and completed >= 0 and last_ckpt != completed:
+                checkpoint(completed)
+            # An abandoned round leaves the server busy: the state of the last round it
+            # committed is kept. Either way the summary comes from the rows written.
         except BaseException as exc:
-            # The job cannot go on (e.g. a cluster head died): say so in the run dir, keep the
-            # last checkpoint for --resume, and let the system stop every actor.
+            # The job cannot go on (an actor gave up, a timeout): say so in the run dir, keep
+            # the state for --resume, and let the system stop every actor.
+            if injector is not None:
+                injector.stop()
             if not isinstance(exc, KeyboardInterrupt):
+                metrics.close()
                 err = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-                _atomic_write(run_dir / "summary.json", json.dumps(_finite({
-                    "rounds": completed + 1, "rounds_total": rounds, "stopped": True,
-                    "error": err, "last_checkpoint": last_ckpt, "run": cfg.run.name,
-                    "wall_time_s": prior_wall + time.time() - t_start}), indent=2))
+                failed = rundir.summary_from_metrics(run_dir, rounds)
+                failed.rounds = completed + 1
+                _finish(failed, cfg, True, prior_wall + time.time() - t_start, last_ckpt, err)
+                rundir.atomic_write_json(run_dir / rundir.SUMMARY, failed, indent=2)
                 system.emit("run_failed", rounds=completed + 1, error=err)
             raise
         finally:
             metrics.close()
             diagnostics.close()
-        summary.update(run=cfg.run.name, mode=cfg.runtime.mode, stopped=bool(stopped),
-                       wall_time_s=prior_wall + time.time() - t_start,
-                       last_checkpoint=last_ckpt, seed=cfg.run.seed)
-        _atomic_write(run_dir / "summary.json", json.dumps(_finite(summary), indent=2))
+        summ = rundir.summary_from_metrics(run_dir, rounds)
+        _finish(summ, cfg, stopped, prior_wall + time.time() - t_start, last_ckpt)
+        rundir.atomic_write_json(run_dir / rundir.SUMMARY, summ, indent=2)
+        summary = summ.to_dict()
         system.emit("run_stopped" if stopped else "run_finished", rounds=summary["rounds"],
-                    final_success_rate=_finite(summary["final_success_rate"]))
+                    final_success_rate=summary["final_success_rate"])
     return summary
 
 
-def summary_from_metrics(path: Path, rounds_total: int) -> dict:
-    """The summary's figures recomputed from metrics.jsonl's global rows."""
-    rows = []
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if row.get("kind") == "global":
-                rows.append(row)
-    evals = [{"round": r["round"], "success_rate": r["success_rate"]} for r in rows
-             if r.get("success_rate") is not None]
-    srs = [e["success_rate"] for e in evals]
-    last = rows[-1] if rows else {}
-    return {"rounds": (last["round"] + 1) if rows else 0, "rounds_total": rounds_total,
-            "final_success_rate": srs[-1] if srs else None,
-            "best_success_rate": max(srs) if srs else None,
-            "random_baseline": last.get("random_baseline"), "evaluations": evals,
-            "energy_total": last.get("energy_total") or dict.fromkeys(
-                ("fly", "train", "comm", "agg", "total"), 0.0)}
+def _chaos_targets(system) -> list:
+    """The actors a chaos spec may hit: alive, with their role label and pid."""
+    from fedhub import chaos as chaos_mod
+
+    out = []
+    for row in system.actors():
+        role, _ = rundir.actor_role(row)
+        if row.get("state") == "alive" and row.get("pid"):
+            out.append(chaos_mod.Target(str(row["name"]), role, int(row["pid"])))
+    return out
+
+
+def _drive_round(rt, system, gs, t: int, stop: StopSignal, timeout: float, attempts: int, log,
+                 dispatched) -> dict | None:
+    """Round t from the global server, surviving its death: the restarted server continues from
+    its last commit, so the round is simply asked again (a round it had committed is answered
+    from its commit, never run twice). None if a second stop request abandons it."""
+    for attempt in range(attempts + 1):
+        fut = gs.run_round.remote(t)
+        if attempt == 0:
+            dispatched()
+        try:
+            return _wait_round(rt, fut, stop, timeout * 4, log)
+        except rt.ActorDiedError as exc:
+            if "gave up" in exc.reason or attempt == attempts:
+                raise
+            log(f"{exc.actor} died during round {t + 1}: asking again once it is back")
+            system.emit("round_redriven", round=t, actor=exc.actor, reason=exc.reason)
+            rt.retry(lambda: gs.status.remote(), timeout=timeout, attempts=attempts)
+    raise AssertionError("unreachable")
+
+
+def _finish(summ: rundir.Summary, cfg: config_mod.Config, stopped: bool, wall_time_s: float,
+            last_ckpt: int | None, error: str | None = None) -> None:
+    """The run's facts that the rows do not hold."""
+    summ.run, summ.mode, summ.seed = cfg.run.name, cfg.runtime.mode, cfg.run.seed
+    summ.stopped, summ.wall_time_s = bool(stopped or error), wall_time_s
+    summ.last_checkpoint, summ.error = last_ckpt, error
 
 
 def _wait_round(rt, fut, stop: StopSignal, timeout: float, log) -> dict | None:

@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["ClusterPlan", "Scheduler", "SchedulerError", "leach_threshold"]
+__all__ = ["ClusterPlan", "Scheduler", "SchedulerError", "leach_threshold", "shares"]
 
 # Stream tags: one independent random stream per purpose, so changing how explorers are drawn
 # never changes which learners are drawn.
@@ -48,6 +48,13 @@ _LEACH_BLOCK = 256  # LEACH draws are generated in blocks of rounds so a history
 
 class SchedulerError(ValueError):
     """A round cannot be planned as asked (too few alive UAVs, bad shapes or parameters)."""
+
+
+def shares(n: int, parts: int) -> tuple[int, ...]:
+    """`n` split into `parts` near-equal shares that sum to exactly `n` (larger shares first):
+    the one rule for splitting B over Explorer processes and K over Learner processes."""
+    base, extra = divmod(int(n), int(parts))
+    return tuple(base + (1 if i < extra else 0) for i in range(int(parts)))
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,8 @@ class ClusterPlan:
     """The K learners 𝕂_c^t (sorted), drawn uniformly without replacement from alive UAVs."""
     cluster_head: int
     """The LEACH-elected UAV that aggregates and broadcasts (pays E_agg)."""
+    explorer_procs: int = 1
+    """Explorer processes that fly the explorers (each a contiguous share of them)."""
 
     def to_dict(self) -> dict:
         """Plain JSON-ready dict (tuples become lists)."""
@@ -72,11 +81,15 @@ class ClusterPlan:
         d["active_learners"] = list(self.active_learners)
         return d
 
-    def explorer_budgets(self) -> tuple[int, ...]:
-        """Split B over the explorers as evenly as possible; the shares sum to exactly B."""
-        n = len(self.explorers)
-        base, extra = divmod(self.budget, n)
-        return tuple(base + (1 if i < extra else 0) for i in range(n))
+    def process_budgets(self) -> tuple[int, ...]:
+        """B split over the Explorer processes; the shares sum to exactly B."""
+        return shares(self.budget, self.explorer_procs)
+
+    def process_explorers(self, j: int) -> tuple[int, ...]:
+        """The UAVs Explorer process j flies, in the order of its env slots (slot i is flown by
+        UAV `process_explorers(j)[i]`; E_fly of slot i goes to it)."""
+        per = len(self.explorers) // self.explorer_procs
+        return tuple(self.explorers[j * per:(j + 1) * per])
 
 
 def leach_threshold(round: int, p: float) -> float:
@@ -103,6 +116,7 @@ class Scheduler:
         seed: int,
         leach_p: float = 0.1,
         energy_aware: bool = False,
+        explorer_procs: int = 1,
     ):
         for name, value in (
             ("n_clusters", n_clusters),
@@ -110,6 +124,7 @@ class Scheduler:
             ("n_explorers", n_explorers),
             ("budget", budget),
             ("K", K),
+            ("explorer_procs", explorer_procs),
         ):
             if not isinstance(value, (int, np.integer)) or value < 1:
                 raise SchedulerError(f"{name} must be an integer >= 1, got {value!r}")
@@ -120,6 +135,10 @@ class Scheduler:
         if n_explorers > cluster_size:
             raise SchedulerError(
                 f"n_explorers = {n_explorers} cannot exceed cluster_size = {cluster_size}"
+            )
+        if n_explorers % explorer_procs:
+            raise SchedulerError(
+                f"n_explorers = {n_explorers} must be a multiple of explorer_procs = {explorer_procs}"
             )
         if not isinstance(seed, (int, np.integer)) or seed < 0:
             raise SchedulerError(f"seed must be a non-negative integer, got {seed!r}")
@@ -133,6 +152,7 @@ class Scheduler:
         self.seed = int(seed)
         self.leach_p = float(leach_p)
         self.energy_aware = bool(energy_aware)
+        self.explorer_procs = int(explorer_procs)
         self.leach_period = _period(self.leach_p)
         # _ch[c, t] = cluster head of cluster c in round t, valid for t < self._known.
         self._ch = np.full((self.n_clusters, 64), -1, dtype=np.int64)
@@ -173,6 +193,7 @@ class Scheduler:
                     budget=self.budget,
                     active_learners=tuple(int(i) for i in np.sort(learners)),
                     cluster_head=ch,
+                    explorer_procs=self.explorer_procs,
                 )
             )
         self._record(round, [p.cluster_head for p in plans])

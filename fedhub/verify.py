@@ -8,8 +8,8 @@ Whatever was killed or frozen during a run, its run dir must show:
 - the experience log complete and consistent with the metrics: per cluster, each completed round
   has exactly one `collected` record of B transitions and one `committed` record, and the UCR
   recomputed from the logged minibatch indices equals the row's `ucr`;
-- no transition counted twice: the transition ids (`episode_id`, `t`) of a cluster's log are
-  unique;
+- no transition counted twice: the transition ids (`episode_id`, `slot`, `t`: the explorer's
+  episode, the UAV's env slot in it, the step) of a cluster's log are unique;
 - checkpoints loadable: each checkpoint matches its manifest (sizes and checksums) and its
   arrays load without pickle.
 
@@ -111,14 +111,14 @@ def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
         key = (r.kind, r.round)
         seen[key] = seen.get(key, 0) + 1
         if r.kind == explog.COLLECTED and seen[key] == 1 and r.round < n_rounds:
-            ep, st = r.arrays.get("episode_id"), r.arrays.get("t")
-            if ep is None or st is None:
+            ep, sl, st = (r.arrays.get(k) for k in ("episode_id", "slot", "t"))
+            if ep is None or sl is None or st is None:
                 rep.problems.append(f"replay/c{c}: round {r.round}: transitions without ids")
                 continue
             n = len(ep)
             if n != budget:
                 rep.problems.append(f"replay/c{c}: round {r.round} logged {n} transitions, B = {budget}")
-            for pair in zip(ep.tolist(), st.tolist(), strict=True):
+            for pair in zip(ep.tolist(), sl.tolist(), st.tolist(), strict=True):
                 if pair in ids:
                     dup_ids += 1
                 ids.add(pair)
@@ -127,7 +127,7 @@ def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
     if twice:
         rep.problems.append(f"replay/c{c}: rounds {twice[:10]} logged more than once")
     if dup_ids:
-        rep.problems.append(f"replay/c{c}: {dup_ids} transitions logged twice (same episode_id, t)")
+        rep.problems.append(f"replay/c{c}: {dup_ids} transitions logged twice (same episode_id, slot, t)")
     for t in range(n_rounds):
         for kind in (explog.COLLECTED, explog.COMMITTED):
             if (kind, t) not in seen:

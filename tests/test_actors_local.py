@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedhub import config, metrics, run
-from fedhub.actors.cluster_head import split
+from fedhub import config, experience, metrics, run
 from fedhub.actors.explorer import Explorer
 from fedhub.actors.learner import Learner
 from fedhub.rl import dqn
@@ -30,12 +29,6 @@ def _rows(run_dir: Path, kind: str) -> list[dict]:
 
 def _events(run_dir: Path) -> list[dict]:
     return [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
-
-
-def test_split_sums_exactly():
-    assert split(96, 1) == [96]
-    assert split(97, 3) == [33, 32, 32]
-    assert sum(split(513, 7)) == 513
 
 
 def test_explorer_delivers_exactly_n_and_carries_the_surplus_over():
@@ -133,7 +126,7 @@ def test_local_run_budget_ucr_learners_energy(tmp_path, variant):
     assert len(clusters) == cfg.run.rounds * cfg.topology.clusters
     for row in clusters:
         c, t = row["cluster"], row["round"]
-        log = np.load(tmp_path / "replay" / f"c{c}" / f"round-{t:06d}.npz")
+        log = experience.load_round(tmp_path / "replay" / f"c{c}", t)
         assert row["budget_used"] == B == len(log["slots"]) == len(log["tr/action"])
         assert row["buffer_size"] == min((t + 1) * B, cfg.replay.capacity)
         assert len(set(row["active_learners"])) == K == len(log["active_learners"])
@@ -186,7 +179,7 @@ def test_checkpoint_round_trips_the_global_model(tmp_path):
     assert b.restore(str(tmp_path)) == 2
     for k in a.theta:
         np.testing.assert_array_equal(a.theta[k], b.theta[k])
-    assert b.summary()["best_success_rate"] == 0.5
+    assert b.evals == [(2, 0.5)]
 
 
 def test_messages_are_versioned_and_checked():

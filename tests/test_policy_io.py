@@ -136,4 +136,4 @@ def test_bad_sources_exit_2(trained, tmp_path, capsys):
     empty.mkdir()
     (empty / "config.yaml").write_text("{}\n")
     assert cli.main(["export", str(empty), "--out", str(tmp_path / "y.pt")]) == 2
-    assert "no checkpoint" in capsys.readouterr().err
+    assert "no complete checkpoint" in capsys.readouterr().err

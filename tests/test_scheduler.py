@@ -50,7 +50,18 @@ def test_budget_is_exactly_b_independent_of_k(K):
     # Assert
     assert [p.budget for p in plans] == [100, 100]
     assert all(len(p.active_learners) == K == len(set(p.active_learners)) for p in plans)
-    assert plans[0].explorer_budgets() == (34, 33, 33)
+    assert plans[0].process_budgets() == (100,)
+    three = _sched(K=K, n_explorers=3, budget=100, explorer_procs=3).plan(0)[0]
+    assert three.process_budgets() == (34, 33, 33)
+    assert [three.process_explorers(j) for j in range(3)] == [(u,) for u in three.explorers]
+
+
+def test_shares_sum_exactly():
+    from fedhub.scheduler import shares
+
+    assert shares(96, 1) == (96,)
+    assert shares(97, 3) == (33, 32, 32)
+    assert sum(shares(513, 7)) == 513
 
 
 def test_every_uav_is_ch_once_per_epoch_when_p_divides():

@@ -20,7 +20,7 @@ import numpy as np
 import psutil
 import pytest
 
-from fedhub import config, metrics, run
+from fedhub import config, experience, metrics, run
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -177,7 +177,7 @@ def test_exact_budget_K_learners_ucr_and_energy(process_run):
     seen = set()
     for row in rows:
         c, t = row["cluster"], row["round"]
-        log = np.load(run_dir / "replay" / f"c{c}" / f"round-{t:06d}.npz")
+        log = experience.load_round(run_dir / "replay" / f"c{c}", t)
         # exactly B new transitions, each in its own slot, none seen in an earlier round
         assert row["budget_used"] == row["budget"] == B == len(np.unique(log["slots"]))
         keys = set(zip(log["tr/episode_id"].tolist(), log["tr/t"].tolist(), log["tr/slot"].tolist(),
@@ -247,7 +247,7 @@ def test_killed_explorer_and_learner_mid_round(tmp_path):
     assert [r["budget_used"] for r in rows] == [cfg.protocol.budget] * len(rows)
     for r in rows:
         assert r["buffer_size"] == (r["round"] + 1) * cfg.protocol.budget
-        log = np.load(tmp_path / "replay" / f"c{r['cluster']}" / f"round-{r['round']:06d}.npz")
+        log = experience.load_round(tmp_path / "replay" / f"c{r['cluster']}", r["round"])
         keys = set(zip(log["tr/episode_id"].tolist(), log["tr/t"].tolist(), log["tr/slot"].tolist(),
                        strict=True))
         assert len(keys) == cfg.protocol.budget

@@ -214,27 +214,34 @@ class Client:
 
     def _drain_events(self) -> None:
         self._events_seen = time.monotonic()
+        batch = []
         while True:
             try:
                 topic, body = self.sub.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
-                return
+                break
             except ValueError:
                 continue
             try:
                 ev = msgpack.unpackb(body, raw=False)
-                name = ev["name"]
+                batch.append((topic, ev["name"], ev))
             except Exception:
                 continue
+        # A death followed by giving up, read together: the pending calls fail as "gave up" (the
+        # final word), not as a death that a caller would wait out.
+        gave_up_now = {name for topic, name, _ in batch if topic == b"actor_gave_up"}
+        for topic, name, ev in batch:
             inc = ev.get("incarnation")
             if topic in (b"actor_died", b"actor_gave_up"):
-                if topic == b"actor_gave_up":
-                    self.gave_up.add(name)
+                if topic == b"actor_gave_up" or name in gave_up_now:
+                    if topic == b"actor_gave_up":
+                        self.gave_up.add(name)
                     reason = "gave up (restart budget spent)"
                 else:
                     reason = f"died ({ev.get('reason', 'unknown')})"
-                    if isinstance(inc, int):  # calls from now on are for the next incarnation
-                        self.known[name] = max(self.known.get(name, 0), inc + 1)
+                if topic == b"actor_died" and isinstance(inc, int):
+                    # calls from now on are for the next incarnation
+                    self.known[name] = max(self.known.get(name, 0), inc + 1)
                 self.down.add(name)
                 for cid in [c for c, f in self.pending.items() if f.actor == name and
                             (not isinstance(inc, int) or f.inc <= inc)]:

@@ -1,0 +1,38 @@
+"""`fedhub verify RUN_DIR [--json]`: check a run dir's invariants (fedhub.verify); exit 1 if broken."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HELP = "check a run dir: every round once, budget exact, experience log complete, no duplicates"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run_dir", help="a run directory (runs/<name>)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    from fedhub import rundir, verify
+
+    d = Path(args.run_dir)
+    if not (d / rundir.CONFIG).is_file():
+        print(f"fedhub verify: {d} is not a run dir (no {rundir.CONFIG})", file=sys.stderr)
+        return 2
+    rep = verify.verify(d)
+    if args.json:
+        print(json.dumps(rep.to_dict(), default=str))
+    else:
+        f = rep.facts
+        print(f"{d}: {f.get('rounds')} of {f.get('rounds_total')} rounds, {f.get('clusters')} "
+              f"clusters, B = {f.get('budget')}; {f.get('transitions')} transitions logged, "
+              f"{f.get('transitions_duplicated')} counted twice, {f.get('transitions_lost')} lost; "
+              f"{f.get('faults_injected')} faults injected, {f.get('actor_deaths')} deaths, "
+              f"{f.get('actor_restarts')} restarts; checkpoints {', '.join(f.get('checkpoints', []))}")
+        for p in rep.problems:
+            print(f"  PROBLEM: {p}")
+        print("OK" if rep.ok else f"BROKEN: {len(rep.problems)} problem(s)")
+    return 0 if rep.ok else 1
