@@ -57,7 +57,8 @@ class ClusterHead:
         episode = {k: np.dtype(v) for k, v in spec["episode"].items()}
         self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode)
         self.buffer = replay.make_replay(r["kind"], int(r["capacity"]), self.schema,
-                                         alpha=r["alpha"], beta=r["beta0"], eps=r["eps"])
+                                         alpha=r["alpha"], beta=r["beta0"], eps=r["eps"],
+                                         insert_priority=r.get("insert_priority", "max"))
         self.ledger = energy.EnergyLedger(1 + self.cluster, int(cfg["topology"]["uavs_per_cluster"]))
         self.energy_model = EnergyModel(cfg)
         self.explorers: list = []
@@ -130,7 +131,8 @@ class ClusterHead:
         used = len(table["action"]) if table else 0
         slots = np.zeros(0, np.int64)
         if used:
-            slots = self.buffer.add({k: table[k] for k in self.schema if k in table})
+            slots = self.buffer.add({k: table[k] for k in self.schema if k in table},
+                                    td_abs=self._insert_td(table, theta, target, t))
         if len(ep.get("episode_id", ())):
             self.buffer.update_episodes(ep["episode_id"], ep_outcome=ep["ep_outcome"],
                                         ep_closest=ep["ep_closest"])
@@ -180,6 +182,15 @@ class ClusterHead:
             uav_energy=np.asarray(uav_energy, np.float64), events=events,
             retries=list(self.retries)).to_wire()
 
+    def _insert_td(self, table: dict, theta: dict, target: dict, t: int):
+        """|δ| of the new transitions under the round's θ (replay.insert_priority = td, PER only;
+        one extra learner call per round), else None."""
+        if getattr(self.buffer, "insert_priority", None) != "td":
+            return None
+        data = {c: np.asarray(table[c])[None] for c in UPDATE_COLUMNS}
+        [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner", t)
+        return np.asarray(td, np.float64).reshape(-1)
+
     def _log(self, t: int, plan: dict, table: dict, slots: np.ndarray, indices) -> None:
         """Durable experience log: this round's new transitions, their buffer slots and the K
         minibatches' indices (UCR can be recomputed from it)."""
@@ -207,12 +218,12 @@ class ClusterHead:
         data = {c: s.data[c] for c in UPDATE_COLUMNS}
         [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner",
                             int(round_))
-        subset, td_sub = metrics.high_td_subset(s.indices, td, p=float(p["high_td_p"]), return_td=True)
         cols = self.buffer.gather(np.arange(n))
         kappa_all = np.asarray(envs.key_indicator(self.cfg["env"]["name"], cols, stage), bool)
-        kappa_sub = kappa_all[np.asarray(subset, np.int64)]
-        return Diagnosis(self.cluster, int(round_), stage, float(metrics.ker(kappa_sub, kappa_all)),
-                         float(metrics.ktc(kappa_sub, td_sub)), int(len(subset)),
+        k, c, size = metrics.ker_ktc(s.indices, np.asarray(td).reshape(s.indices.shape), kappa_all,
+                                     p=float(p["high_td_p"]),
+                                     estimator=p.get("ker_estimator", "pooled"))
+        return Diagnosis(self.cluster, int(round_), stage, float(k), float(c), size,
                          float(kappa_all.mean())).to_wire()
 
     # ---- checkpoints -----------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import sys
 from fedhub import __version__
 
 # Order is the order shown by `fedhub --help`.
-COMMANDS = ("up", "monitor", "ps", "validate", "plot", "render", "keys")
+COMMANDS = ("up", "monitor", "ps", "validate", "plot", "render", "keys", "sweep", "report", "advise")
 
 
 def _load(name: str):

@@ -109,6 +109,8 @@ class ProtocolConfig:
     leach_p: float = F(0.1, "LEACH p: desired fraction of cluster heads; rotation period 1/p rounds",
                        gt=0.0, le=1.0)
     energy_aware_leach: bool = F(False, "weight the LEACH threshold by residual energy")
+    ker_estimator: str = F("pooled", "KER/KTC estimate: one T_p from all pooled draws (pooled) or the "
+                           "mean over minibatches (per_minibatch)", choices=("pooled", "per_minibatch"))
 
 
 @dataclass
@@ -121,6 +123,9 @@ class ReplayConfig:
     beta0: float = F(0.4, "PER β at round 0 (importance-weight exponent)", ge=0.0, le=1.0)
     beta_final: float = F(1.0, "PER β at the last round (annealed linearly)", ge=0.0, le=1.0)
     eps: float = F(1e-6, "PER ε added to |δ| so no priority is zero", gt=0.0)
+    insert_priority: str = F("max", "PER priority of a new transition: the max seen (max), the stored "
+                             "mean (mean) or its own |δ| under the current θ (td)",
+                             choices=("max", "mean", "td"))
     log_experience: bool = F(True, "keep a durable per-round log of every cluster's new transitions "
                              "and sampled indices in replay/ (~35 KB per cluster and round at B=512, compressed)")
 
@@ -370,6 +375,9 @@ def _check_cross(cfg: Config) -> None:
     if r.capacity < p.budget:
         raise ConfigError("replay.capacity", f"got {r.capacity}, must be ≥ protocol.budget = "
                           f"{p.budget} (a round's experience must fit)")
+    if p.learn_starts > r.capacity:
+        raise ConfigError("protocol.learn_starts", f"got {p.learn_starts}, must be ≤ replay.capacity = "
+                          f"{r.capacity} (a fuller buffer than it can hold never starts learning)")
     if r.beta_final < r.beta0:
         raise ConfigError("replay.beta_final", f"got {r.beta_final}, must be ≥ replay.beta0 = {r.beta0}")
     if e.eps_end > e.eps_start:

@@ -7,6 +7,13 @@ Definitions follow the paper (eq. (5), §V-B) as operationalised in ARCHITECTURE
   from the training sampling distribution, score every distinct drawn transition's |δ| with the
   current networks, keep the top p (fraction; the paper uses 5 %, p = 0.05).
 - KER = P(κ=1 | T_p) − P(κ=1 | D);  KTC = Σ_{T_p} κ|δ| / Σ_{T_p} |δ|.
+- Two estimators of KER/KTC from the same R draws (`protocol.ker_estimator`, `ker_ktc`):
+  ``pooled`` (default) forms one T_p from all R·b pooled draws; ``per_minibatch`` (the paper's
+  wording: "averaging over replay-resampled minibatches") takes the top p of each minibatch
+  (ceil(p·b) ≥ 1 transitions) and averages the R per-minibatch KER/KTC. The pooled estimate is the
+  default because its T_p has the same size (≈ p·4096) at every b: per minibatch, T_p is 1
+  transition at b ≤ 20 and 13 at b = 256, so the estimate's noise and granularity change with b
+  itself, which confounds the very (K, b) comparison the study makes.
 - Stage: "discovery" while the rolling test success rate is below a threshold, "refinement" from
   the first evaluation at which it reaches it.
 
@@ -25,10 +32,12 @@ from scipy import stats
 __all__ = [
     "MIN_POOLED_TRANSITIONS",
     "SUCCESS",
+    "KER_ESTIMATORS",
     "Spearman",
     "detect_stage",
     "high_td_subset",
     "ker",
+    "ker_ktc",
     "ktc",
     "n_pool_draws",
     "spearman",
@@ -132,6 +141,36 @@ def ktc(kappa_subset, td_abs_subset) -> float:
         raise ValueError("td_abs_subset must be finite and >= 0")
     mass = td.sum()
     return float(td[k].sum() / mass) if mass > 0 else float("nan")
+
+
+KER_ESTIMATORS = ("pooled", "per_minibatch")
+
+
+def ker_ktc(indices, td_abs, kappa_all, p: float = 0.05, estimator: str = "pooled"):
+    """(KER, KTC, |T_p|) from R minibatch draws `indices` [R, b] scored `td_abs` [R, b] and κ over
+    the whole buffer (`kappa_all`, indexed by buffer slot). `estimator`: "pooled" or
+    "per_minibatch" (see the module docstring). |T_p| is the pooled subset's size, or the mean
+    per-minibatch subset size."""
+    if estimator not in KER_ESTIMATORS:
+        raise ValueError(f"ker estimator {estimator!r} unknown; allowed: {KER_ESTIMATORS}")
+    idx = np.asarray(indices)
+    td = np.asarray(td_abs, dtype=np.float64)
+    kap = _as_bool("kappa_all", kappa_all)
+    if estimator == "pooled" or idx.ndim != 2:
+        sub, td_sub = high_td_subset(idx, td, p=p, return_td=True)
+        k_sub = kap[np.asarray(sub, np.int64)]
+        return ker(k_sub, kap), ktc(k_sub, td_sub), int(len(sub))
+    kers, ktcs, sizes = [], [], []
+    for row_i, row_td in zip(idx, td, strict=True):
+        sub, td_sub = high_td_subset(row_i, row_td, p=p, return_td=True)
+        k_sub = kap[np.asarray(sub, np.int64)]
+        kers.append(ker(k_sub, kap))
+        v = ktc(k_sub, td_sub)
+        if math.isfinite(v):
+            ktcs.append(v)
+        sizes.append(len(sub))
+    return (float(np.mean(kers)), float(np.mean(ktcs)) if ktcs else float("nan"),
+            int(round(float(np.mean(sizes)))))
 
 
 def success_rate(outcomes) -> float:

@@ -23,6 +23,7 @@ Schema = dict[str, tuple[tuple[int, ...], Any]]
 EPISODE_DEFAULTS: dict[str, float] = {"ep_outcome": 0, "ep_closest": np.nan}
 
 REPLAY_KINDS = ("per", "uniform")
+INSERT_PRIORITIES = ("max", "mean", "td")
 
 
 class Sample(NamedTuple):
@@ -81,8 +82,11 @@ class _Replay:
         return self._size
 
     # ---- writing -------------------------------------------------------------------------------
-    def add(self, batch: dict[str, np.ndarray]) -> np.ndarray:
-        """Append a transition table (FIFO: the oldest rows are overwritten); returns its slots."""
+    def add(self, batch: dict[str, np.ndarray], td_abs=None) -> np.ndarray:
+        """Append a transition table (FIFO: the oldest rows are overwritten); returns its slots.
+
+        `td_abs` (PER with ``insert_priority="td"``): the rows' |δ| scored before insertion, used
+        as their initial priority; ignored by uniform replay and the other insert rules."""
         unknown = sorted(set(batch) - set(self.schema))
         if unknown:
             raise KeyError(f"replay.add: unknown columns {unknown}; schema has {sorted(self.schema)}")
@@ -108,9 +112,11 @@ class _Replay:
                 self._cols[name][idx] = col.astype(dtype, copy=False)
             else:  # an episode column: unknown until the episode ends
                 self._cols[name][idx] = EPISODE_DEFAULTS[name]
+        if td_abs is not None and np.shape(td_abs) != (n,):
+            raise ValueError(f"replay.add: td_abs has shape {np.shape(td_abs)}, expected ({n},)")
         self._ptr = int((self._ptr + n) % self.capacity)
         self._size = min(self._size + n, self.capacity)
-        self._on_add(idx)
+        self._on_add(idx, td_abs)
         return idx
 
     def update_episodes(self, episode_ids, **columns) -> int:
@@ -162,7 +168,7 @@ class _Replay:
         return self._draw(int(b), int(k), rng)
 
     # ---- subclass hooks ------------------------------------------------------------------------
-    def _on_add(self, idx: np.ndarray) -> None:
+    def _on_add(self, idx: np.ndarray, td_abs=None) -> None:
         pass
 
     def _draw(self, b: int, k: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -295,17 +301,31 @@ class SumTree:
 class PrioritizedReplay(_Replay):
     """Proportional prioritized replay: P(i) = p_i^α / Σ_j p_j^α with p_i = |δ_i| + ε.
 
-    New transitions enter at the largest priority seen so far, so each is likely to be replayed
-    at least once before its |δ| is known. A minibatch is drawn stratified: the total mass is cut
-    into b equal segments and one prefix value is drawn uniformly in each.
+    The priority a new transition enters with is `insert_priority`:
+
+    - ``"max"`` (Schaul et al.): the largest priority seen so far, so each new transition is
+      likely replayed before its |δ| is known. When the buffer holds about one round (capacity ≈ B)
+      every stored transition is new each round, all priorities are equal and PER samples exactly
+      like uniform replay (stratified, so without replacement inside one minibatch's segments).
+    - ``"mean"``: the mean priority of the stored transitions (1 in an empty buffer): new data is
+      neither favoured nor starved.
+    - ``"td"``: its own |δ| + ε, scored by the caller with the current networks before insertion
+      (`add(batch, td_abs=...)`; the cluster head does this); without scores it falls back to max.
+
+    A minibatch is drawn stratified: the total mass is cut into b equal segments and one prefix
+    value is drawn uniformly in each.
     """
 
     kind = "per"
 
-    def __init__(self, capacity: int, schema: Schema, alpha: float = 0.6, beta: float = 0.4, eps: float = 1e-6):
+    def __init__(self, capacity: int, schema: Schema, alpha: float = 0.6, beta: float = 0.4, eps: float = 1e-6,
+                 insert_priority: str = "max"):
         super().__init__(capacity, schema)
         if alpha < 0 or eps <= 0:
             raise ValueError(f"PER needs alpha >= 0 and eps > 0, got alpha={alpha}, eps={eps}")
+        if insert_priority not in INSERT_PRIORITIES:
+            raise ValueError(f"PER insert_priority {insert_priority!r} unknown; allowed: {INSERT_PRIORITIES}")
+        self.insert_priority = insert_priority
         self.alpha, self.eps = float(alpha), float(eps)
         self.set_beta(beta)
         self.max_priority = 1.0  # running max of p = |δ| + ε (before the α power)
@@ -316,8 +336,22 @@ class PrioritizedReplay(_Replay):
             raise ValueError(f"PER beta must lie in [0, 1], got {beta}")
         self.beta = float(beta)
 
-    def _on_add(self, idx):
-        self._tree.set(idx, np.full(idx.shape, self.max_priority**self.alpha))
+    def _on_add(self, idx, td_abs=None):
+        if self.insert_priority == "td" and td_abs is not None:
+            p = np.abs(np.asarray(td_abs, dtype=np.float64)) + self.eps
+            if not np.isfinite(p).all():
+                raise ValueError("replay.add: td_abs has non-finite values")
+            self._tree.set(idx, p**self.alpha)
+            self.max_priority = max(self.max_priority, float(p.max()) if p.size else 0.0)
+            return
+        if self.insert_priority == "mean":
+            # Mean of the stored transitions' p (before α), excluding the slots being overwritten.
+            old = np.setdiff1d(np.arange(self._size), idx, assume_unique=False)
+            q = self._tree.leaves()[old]
+            prio = float(np.mean(q ** (1.0 / self.alpha))) if q.size and self.alpha > 0 else 1.0
+        else:
+            prio = self.max_priority
+        self._tree.set(idx, np.full(idx.shape, prio**self.alpha))
 
     def probabilities(self) -> np.ndarray:
         """P(i) of every stored slot (float64 [len(self)]), for tests and diagnostics."""
@@ -381,11 +415,13 @@ class PrioritizedReplay(_Replay):
 
 
 def make_replay(
-    kind: str, capacity: int, schema: Schema, alpha: float = 0.6, beta: float = 0.4, eps: float = 1e-6
+    kind: str, capacity: int, schema: Schema, alpha: float = 0.6, beta: float = 0.4, eps: float = 1e-6,
+    insert_priority: str = "max",
 ) -> _Replay:
-    """A replay buffer by config name: ``"per"`` or ``"uniform"`` (α, β, ε are PER's)."""
+    """A replay buffer by config name: ``"per"`` or ``"uniform"`` (α, β, ε, insert_priority are PER's)."""
     if kind == "per":
-        return PrioritizedReplay(capacity, schema, alpha=alpha, beta=beta, eps=eps)
+        return PrioritizedReplay(capacity, schema, alpha=alpha, beta=beta, eps=eps,
+                                 insert_priority=insert_priority)
     if kind == "uniform":
         return UniformReplay(capacity, schema)
     raise ValueError(f"replay kind {kind!r} unknown; allowed: {REPLAY_KINDS}")

@@ -1,0 +1,28 @@
+"""`fedhub report DIR --out OUT`: the paper's figures, Spearman and findings tables for a sweep."""
+
+from __future__ import annotations
+
+import sys
+
+HELP = "write a sweep's report: figures, Spearman table and the paper's findings checked"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("dir", help="sweep directory (holds results.jsonl)")
+    parser.add_argument("--out", required=True, help="report directory (report.md, *.png)")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    if not (Path(args.dir) / "results.jsonl").is_file():
+        print(f"fedhub report: {args.dir} has no results.jsonl (run `fedhub sweep` first)",
+              file=sys.stderr)
+        return 2
+    from fedhub.study.report import build_report
+
+    res = build_report(args.dir, args.out)
+    for f in res["findings"]:
+        print(f"{f['verdict']:>15}  {f['world']:8} {f['paper']}: {f['measured']}")
+    print(f"fedhub report: {Path(args.out) / 'report.md'} and {len(res['figures'])} figures")
+    return 0

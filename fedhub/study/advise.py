@@ -1,0 +1,135 @@
+"""`fedhub advise`: the Pareto front of success against learning energy (and UCR) over (K, b).
+
+A configuration is on the front when no other has at least its success for at most its energy
+(one strictly better). The recommendation: with `target`, the cheapest front point that reaches
+it; with `energy_budget`, the most successful front point within it; with both, the cheapest
+that meets the target within the budget; with neither, the knee (largest success per kJ above
+the front's cheapest point is not meaningful at zero, so: the highest success).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from fedhub.study.report import (
+    B_KEY,
+    K_KEY,
+    _finite,
+    _plt,
+    config_key_names,
+    configurations,
+    load_rows,
+)
+
+
+def pareto_front(points: list[dict], x: str = "energy_learn_kj", y: str = "final_success",
+                 minimize_x: bool = True) -> list[dict]:
+    """Points not dominated in (x low, y high) (x high when not `minimize_x`), sorted by x."""
+    pts = [p for p in points if _finite(p.get(x)) and _finite(p.get(y))]
+    sx = 1.0 if minimize_x else -1.0
+    front = []
+    for p in pts:
+        dominated = any(sx * q[x] <= sx * p[x] and q[y] >= p[y]
+                        and (sx * q[x] < sx * p[x] or q[y] > p[y]) for q in pts)
+        if not dominated:
+            front.append(p)
+    return sorted(front, key=lambda p: sx * p[x])
+
+
+def recommend(front: list[dict], energy_budget: float | None = None,
+              target: float | None = None) -> tuple[dict | None, str]:
+    """The recommended front point and why."""
+    cand = list(front)
+    if energy_budget is not None:
+        cand = [p for p in cand if p["energy_learn_kj"] * 1e3 <= energy_budget]
+        if not cand:
+            return None, f"no configuration fits the energy budget of {energy_budget:,.0f} J"
+    if target is not None:
+        hit = [p for p in cand if p["final_success"] >= target]
+        if not hit:
+            best = max(cand, key=lambda p: p["final_success"])
+            return best, (f"no configuration reaches {100 * target:.0f} %; the best within the "
+                          f"budget is shown")
+        return min(hit, key=lambda p: p["energy_learn_kj"]), (
+            f"the cheapest configuration reaching {100 * target:.0f} %")
+    if not cand:
+        return None, "no configuration with success and energy"
+    return max(cand, key=lambda p: p["final_success"]), (
+        "the most successful configuration" + (" within the budget" if energy_budget else ""))
+
+
+def advise(sweep_dir: str | Path, energy_budget: float | None = None, target: float | None = None,
+           out: str | Path | None = None) -> dict:
+    rows = load_rows(sweep_dir)
+    points = configurations(rows)
+    keys = config_key_names(rows)
+    result = {"keys": keys, "worlds": {}}
+    for env in sorted({p["env"] for p in points}):
+        pts = [p for p in points if p["env"] == env]
+        front = pareto_front(pts)
+        front_ucr = pareto_front(pts, x="ucr_mean", minimize_x=False)
+        rec, why = recommend(front, energy_budget, target)
+        result["worlds"][env] = {"front": front, "front_ucr": front_ucr, "recommended": rec,
+                                 "why": why, "points": pts}
+    if out is not None:
+        result["figure"] = str(_figure(result, Path(out)))
+    return result
+
+
+def _figure(result: dict, out: Path) -> Path:
+    plt = _plt()
+    envs = list(result["worlds"])
+    fig, axes = plt.subplots(2, max(1, len(envs)), figsize=(5 * max(1, len(envs)), 7.5), squeeze=False)
+    for j, env in enumerate(envs):
+        w = result["worlds"][env]
+        for row, (xcol, front, xl) in enumerate((("energy_learn_kj", w["front"], "learning energy, kJ"),
+                                                 ("ucr_mean", w["front_ucr"], "UCR"))):
+            ax = axes[row][j]
+            pts = [p for p in w["points"] if _finite(p.get(xcol)) and _finite(p.get("final_success"))]
+            ax.scatter([p[xcol] for p in pts], [100 * p["final_success"] for p in pts], c="grey",
+                       s=14, label="configurations")
+            ax.plot([p[xcol] for p in front], [100 * p["final_success"] for p in front], "o-",
+                    color="C3", label="Pareto front")
+            for p in front:
+                ax.annotate(f"K{p.get(K_KEY)} b{p.get(B_KEY)}", (p[xcol], 100 * p["final_success"]),
+                            fontsize=6)
+            rec = w["recommended"]
+            if rec is not None and row == 0:
+                ax.scatter([rec[xcol]], [100 * rec["final_success"]], marker="*", s=160, c="gold",
+                           edgecolors="black", zorder=5, label="recommended")
+            ax.set_xlabel(xl)
+            ax.set_ylabel("final success %")
+            ax.set_title(f"{env}", fontsize=9)
+            ax.legend(fontsize=7)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "pareto.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def table(result: dict) -> str:
+    keys = [k for k in result["keys"] if k != "env"]
+    lines = []
+    for env, w in result["worlds"].items():
+        lines.append(f"{env}: Pareto front of final success against learning energy")
+        lines.append("  " + "  ".join(f"{k:>14}" for k in keys) + "  success %  energy kJ   UCR")
+        for p in w["front"]:
+            mark = " *" if p is w["recommended"] else ""
+            ucr = p.get("ucr_mean")
+            lines.append("  " + "  ".join(f"{str(p.get(k)):>14}" for k in keys)
+                         + f"  {100 * p['final_success']:9.1f}  {p['energy_learn_kj']:9.1f}  "
+                         + (f"{ucr:5.3f}" if _finite(ucr) else "    –") + mark)
+        rec = w["recommended"]
+        if rec is None:
+            lines.append(f"  recommended: none ({w['why']})")
+        else:
+            desc = ", ".join(f"{k}={rec.get(k)}" for k in keys)
+            lines.append(f"  recommended: {desc} ({w['why']}): {100 * rec['final_success']:.1f} % "
+                         f"for {rec['energy_learn_kj']:,.1f} kJ")
+    return "\n".join(lines)
+
+
+__all__ = ["advise", "pareto_front", "recommend", "table", "math"]

@@ -1,0 +1,286 @@
+"""Run a sweep: every trial of a spec in local mode, in parallel worker processes or Ray tasks.
+
+Layout of DIR:
+
+    DIR/spec.yaml                  the spec as run
+    DIR/trials/<id>/               the trial's run dir (config.yaml, metrics.jsonl, summary.json ...)
+    DIR/trials/<id>/result.json    written once the trial finished: its row and curves, or its error
+    DIR/results.csv, results.jsonl one row per finished trial (the columns: `columns(spec)`)
+
+Resuming: a trial whose result.json says "ok" is skipped; a failed trial, or a run dir without
+result.json (torn: the sweep was killed while it ran), is deleted and run again.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import csv
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+
+from fedhub.study.results import COLUMNS
+from fedhub.study.spec import Spec, Trial
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def columns(spec: Spec) -> list[str]:
+    return ["trial", *spec.grid_keys, "seed", *COLUMNS, "status"]
+
+
+def execute_trial(base: str, overrides: list[str], run_dir: str) -> dict:
+    """Run one trial in this process (local mode) and return its result: {"status": "ok", "row",
+    "curves", "wall_s"} or {"status": "failed", "error", "traceback"}. Never raises."""
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, "1")
+    t0 = time.time()
+    try:
+        from fedhub import config
+        from fedhub import run as run_mod
+        from fedhub.study.results import summarize, trial_rows
+
+        cfg = config.load(base, [*overrides, "runtime.mode=local"])
+        rd = run_mod.new_run_dir(cfg, run_dir)
+        summary = run_mod.train(cfg, rd)
+        row = summarize(trial_rows(rd), int(cfg.run.rounds), cfg.env.name)
+        curves = row.pop("_curves")
+        row["wall_s"] = float(summary.get("wall_time_s", time.time() - t0))
+        if summary.get("stopped"):
+            raise RuntimeError(f"the run stopped after {summary.get('rounds')} rounds")
+        return {"status": "ok", "row": row, "curves": curves, "wall_s": time.time() - t0}
+    except BaseException as exc:  # noqa: BLE001 - a trial's failure is data, not a crash
+        return {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
+                "traceback": traceback.format_exc(limit=8), "wall_s": time.time() - t0}
+
+
+def _result_path(out: Path, trial: Trial) -> Path:
+    return out / "trials" / trial.id / "result.json"
+
+
+def read_result(out: Path, trial: Trial) -> dict | None:
+    p = _result_path(out, trial)
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_result(out: Path, trial: Trial, res: dict) -> None:
+    p = _result_path(out, trial)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps({"trial": trial.id, "grid": trial.grid, "seed": trial.seed,
+                               "base": trial.base, "overrides": list(trial.overrides), **res},
+                              default=str))
+    os.replace(tmp, p)
+
+
+def pending(spec: Spec, out: Path) -> list[Trial]:
+    """The trials still to run; failed or torn run dirs are cleared for their rerun."""
+    todo = []
+    for t in spec.trials():
+        res = read_result(out, t)
+        if res is not None and res.get("status") == "ok":
+            continue
+        rd = out / "trials" / t.id
+        if rd.exists():
+            shutil.rmtree(rd)
+        todo.append(t)
+    return todo
+
+
+def result_rows(spec: Spec, out: Path) -> list[dict]:
+    """One row per trial with a result (finished or failed), in spec order."""
+    rows = []
+    for t in spec.trials():
+        res = read_result(out, t)
+        if res is None:
+            continue
+        row = {"trial": t.id, **t.grid, "seed": t.seed, **dict.fromkeys(COLUMNS),
+               **(res.get("row") or {}), "status": res["status"]}
+        rows.append(row)
+    return rows
+
+
+def write_tables(spec: Spec, out: Path) -> list[dict]:
+    """DIR/results.csv and DIR/results.jsonl from the trials' results."""
+    rows = result_rows(spec, out)
+    cols = columns(spec)
+    tmp = out / "results.csv.tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols})
+    os.replace(tmp, out / "results.csv")
+    tmp = out / "results.jsonl.tmp"
+    tmp.write_text("".join(json.dumps({k: r.get(k) for k in cols}) + "\n" for r in rows))
+    os.replace(tmp, out / "results.jsonl")
+    return rows
+
+
+class LocalEngine:
+    """Trials in a pool of worker processes (spawned once, each runs trials one after another)."""
+
+    def __init__(self, workers: int):
+        self.workers = max(1, int(workers))
+
+    def run(self, jobs: list[tuple[Trial, str]], on_start: Callable, on_done: Callable) -> None:
+        for var in THREAD_VARS:  # inherited by the spawned workers before they import numpy
+            os.environ.setdefault(var, "1")
+        queue = list(jobs)
+        ctx = mp.get_context("spawn")
+        while queue:
+            with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(queue)),
+                                        mp_context=ctx) as pool:
+                running: dict[cf.Future, Trial] = {}
+
+                def submit(pool=pool, running=running):
+                    while queue and len(running) < self.workers:
+                        trial, rd = queue.pop(0)
+                        running[pool.submit(execute_trial, trial.base, list(trial.overrides), rd)] = trial
+                        on_start(trial)
+
+                submit()
+                broken = False
+                while running:
+                    done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                    for fut in done:
+                        trial = running.pop(fut)
+                        try:
+                            res = fut.result()
+                        except cf.process.BrokenProcessPool as exc:
+                            res = {"status": "failed", "error": f"worker process died: {exc}"}
+                            broken = True
+                        on_done(trial, res)
+                    if not broken:
+                        submit()
+                if not broken:
+                    return
+
+
+class RayEngine:
+    """Trials as Ray tasks (one CPU each) on an existing cluster."""
+
+    def __init__(self, address: str | None):
+        import ray  # the caller checked that it is installed
+
+        self.ray = ray
+        if not ray.is_initialized():
+            ray.init(address=address or "auto", ignore_reinit_error=True, log_to_driver=False)
+
+    def run(self, jobs, on_start, on_done) -> None:
+        ray = self.ray
+        task = ray.remote(num_cpus=1)(execute_trial)
+        refs = {}
+        for trial, rd in jobs:
+            refs[task.remote(trial.base, list(trial.overrides), rd)] = trial
+            on_start(trial)
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            for ref in done:
+                trial = refs.pop(ref)
+                try:
+                    res = ray.get(ref)
+                except Exception as exc:  # noqa: BLE001 - a lost task is a failed trial
+                    res = {"status": "failed", "error": f"ray task failed: {exc}"}
+                on_done(trial, res)
+
+
+def run_sweep(spec: Spec, out: Path, engine, *, progress: bool = True, echo=print) -> dict:
+    """Run the spec's pending trials with `engine`; returns counts and the failures."""
+    out = Path(out)
+    (out / "trials").mkdir(parents=True, exist_ok=True)
+    spec_copy = out / "spec.yaml"
+    if not spec_copy.exists():
+        shutil.copyfile(spec.path, spec_copy)
+    total = len(spec.trials())
+    todo = pending(spec, out)
+    stats = {"total": total, "skipped": total - len(todo), "ran": 0, "failed": [], "wall_s": 0.0}
+    if not todo:
+        write_tables(spec, out)
+        echo(f"fedhub sweep: {spec.name}: all {total} trials finished; tables in {out}")
+        return stats
+    echo(f"fedhub sweep: {spec.name}: {len(todo)} of {total} trials to run"
+         + (f" ({stats['skipped']} already finished)" if stats["skipped"] else ""))
+    t0 = time.time()
+    jobs = [(t, str((out / "trials" / t.id).resolve())) for t in todo]
+    bar = _Bar(total, stats["skipped"], enabled=progress)
+
+    def on_start(trial):
+        bar.start(trial)
+
+    def on_done(trial, res):
+        _write_result(out, trial, res)
+        stats["ran"] += 1
+        if res["status"] != "ok":
+            stats["failed"].append((trial.id, res.get("error")))
+            bar.print(f"[red]FAILED[/red] {trial.id}: {res.get('error')}")
+        bar.done(trial, res["status"] == "ok")
+        write_tables(spec, out)
+
+    with bar:
+        engine.run(jobs, on_start, on_done)
+    stats["wall_s"] = time.time() - t0
+    write_tables(spec, out)
+    ok = stats["ran"] - len(stats["failed"])
+    echo(f"fedhub sweep: {spec.name}: {ok} trials finished, {len(stats['failed'])} failed in "
+         f"{stats['wall_s']:.0f} s; tables {out / 'results.csv'}")
+    for tid, err in stats["failed"]:
+        echo(f"fedhub sweep: failed {tid}: {err} (see {out / 'trials' / tid / 'result.json'})")
+    return stats
+
+
+class _Bar:
+    """The rich progress bar: trials done/total, running, failed, elapsed, ETA."""
+
+    def __init__(self, total: int, done: int, enabled: bool = True):
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.console = Console(stderr=True)
+        self.enabled = enabled
+        self.running: set[str] = set()
+        self.failed = 0
+        self.progress = Progress(
+            TextColumn("[bold]sweep"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[running]} running, {task.fields[failed]} failed"),
+            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+            console=self.console, disable=not enabled)
+        self.task = self.progress.add_task("sweep", total=total, completed=done, running=0, failed=0)
+
+    def __enter__(self):
+        self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.progress.__exit__(*exc)
+
+    def start(self, trial) -> None:
+        self.running.add(trial.id)
+        self.progress.update(self.task, running=len(self.running))
+
+    def done(self, trial, ok: bool) -> None:
+        self.running.discard(trial.id)
+        self.failed += 0 if ok else 1
+        self.progress.update(self.task, advance=1, running=len(self.running), failed=self.failed)
+        if self.enabled and not self.console.is_terminal:
+            self.console.print(f"sweep: {self.progress.tasks[0].completed:.0f}/"
+                               f"{self.progress.tasks[0].total:.0f} done ({trial.id}), "
+                               f"{len(self.running)} running, {self.failed} failed")
+
+    def print(self, msg: str) -> None:
+        self.console.print(msg)
