@@ -96,14 +96,19 @@ def spearman_ci(x, y, n_boot: int = N_BOOT, seed: int = 0) -> dict:
     if x.size < 3:
         return {"rho": None, "p": None, "lo": None, "hi": None, "n": int(x.size)}
     sp = metrics.spearman(x, y)
+    from scipy import stats
+
     rng = np.random.default_rng(seed)
-    boots = []
-    for _ in range(n_boot):
-        i = rng.integers(0, x.size, x.size)
-        if np.ptp(x[i]) == 0 or np.ptp(y[i]) == 0:
-            continue
-        boots.append(metrics.spearman(x[i], y[i]).rho)
-    lo, hi = (float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))) if boots else (None, None)
+    idx = rng.integers(0, x.size, (n_boot, x.size))
+    xr = stats.rankdata(x[idx], axis=1)
+    yr = stats.rankdata(y[idx], axis=1)
+    xr -= xr.mean(1, keepdims=True)
+    yr -= yr.mean(1, keepdims=True)
+    den = np.sqrt((xr**2).sum(1) * (yr**2).sum(1))
+    ok = den > 0  # a resample with constant x or y has no rank correlation
+    boots = (xr * yr).sum(1)[ok] / den[ok]
+    lo, hi = ((float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))) if boots.size
+              else (None, None))
     rho = None if math.isnan(sp.rho) else sp.rho
     return {"rho": rho, "p": None if math.isnan(sp.pvalue) else sp.pvalue, "lo": lo, "hi": hi,
             "n": int(x.size)}

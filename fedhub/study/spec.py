@@ -138,7 +138,10 @@ def parse_spec(data: Any, path: Path, *, validate: bool = True) -> Spec:
     if data.get("base") in (None, "", []):
         raise SpecError(f"{where}: base: required (a config path or a built-in config name)")
     bases = data["base"] if isinstance(data["base"], list) else [data["base"]]
-    bases = tuple(resolve_base(str(b), path.parent) for b in bases)
+    try:
+        bases = tuple(resolve_base(str(b), path.parent) for b in bases)
+    except SpecError as exc:
+        raise SpecError(f"{where}: {exc}") from None
     sets = data.get("set") or {}
     grid = data.get("grid") or {}
     for section, mapping in (("set", sets), ("grid", grid)):
