@@ -196,8 +196,8 @@ def test_report_findings_reproduced_on_a_table_that_follows_the_paper(tmp_path):
                 ("per_chem", "pd_chem"), ("per_fire", "sd_fire"), ("rho_chem", "pd_chem"),
                 ("rho_fire", "sd_fire"), ("b_success", "pd_chem"), ("energy_k", "sd_fire")]:
         assert verdicts[key] == report.REPRODUCED, (key, res["findings"])
-    assert res["spearman"]["pd_chem"]["KER"]["rho"] > 0.9
-    assert res["spearman"]["pd_chem"]["KER"]["lo"] is not None
+    assert res["spearman"]["all"]["pd_chem"]["KER"]["rho"] > 0.9
+    assert res["spearman"]["all"]["pd_chem"]["KER"]["lo"] is not None
     md = (tmp_path / "rep_out" / "report.md").read_text()
     assert "| reproduced" not in md or "**reproduced**" in md
     for fig in ("ucr_heatmap.png", "ker_vs_ucr.png", "ktc_vs_ker.png", "success_energy_kb.png",

@@ -148,11 +148,24 @@ def _grid_means(pts: list[dict], axis: str, col: str) -> dict:
     return {k: float(np.mean(v)) for k, v in sorted(vals.items())}
 
 
+def _lines(pts: list[dict], axis: str) -> list[list[dict]]:
+    """The points grouped by every configuration column except `axis` (one line per group)."""
+    groups: dict = {}
+    for p in pts:
+        key = tuple(sorted((k, str(v)) for k, v in p.items() if k not in _VALUE_COLS and k != axis))
+        groups.setdefault(key, []).append(p)
+    return list(groups.values())
+
+
+_VALUE_COLS = {"n_seeds", "final_success", "best_success", "ucr_mean", "ker", "ktc",
+               "ker_converged", "energy_learn_kj", "energy_fly_kj", "wall_s"}
+
+
 def _monotone_frac(pts: list[dict], axis: str, other: str, col: str) -> tuple[float, int]:
-    """Fraction of consecutive steps along `axis` (at fixed `other`) where `col` does not rise."""
+    """Fraction of consecutive steps along `axis` (all else fixed) where `col` does not rise."""
     steps = down = 0
-    for o in sorted({p.get(other) for p in pts if p.get(other) is not None}):
-        line = sorted((p[axis], p[col]) for p in pts if p.get(other) == o and _finite(p.get(col)))
+    for group in _lines(pts, axis):
+        line = sorted((p[axis], p[col]) for p in group if _finite(p.get(col)))
         for (_, a), (_, b) in zip(line, line[1:], strict=False):
             steps += 1
             down += b <= a + 1e-9
@@ -248,10 +261,9 @@ def _check_rho_negligible(points, env):
 
 def _spread(pts, axis, col="final_success"):
     """Mean over the other axis of (max − min of col along `axis`)."""
-    other = K_KEY if axis == B_KEY else B_KEY
     spans = []
-    for o in {p.get(other) for p in pts}:
-        line = [p[col] for p in pts if p.get(other) == o and _finite(p.get(col))]
+    for group in _lines(pts, axis):
+        line = [p[col] for p in group if _finite(p.get(col))]
         if len(line) >= 2:
             spans.append(max(line) - min(line))
     return float(np.mean(spans)) if spans else None
@@ -304,18 +316,30 @@ WORLD_OF = {"per_chem": "pd_chem", "per_fire": "sd_fire", "rho_chem": "pd_chem",
 ALL_WORLDS = ("pd_chem", "sd_fire")
 
 
+def regimes(points: list[dict]) -> list[tuple[str, list[dict]]]:
+    """The points split by every configuration column other than world, K, b and replay kind
+    (e.g. replay.capacity): each finding is checked within one regime."""
+    groups: dict[str, list[dict]] = {}
+    for p in points:
+        extra = sorted((k, p[k]) for k in p
+                       if k not in _VALUE_COLS and k not in ("env", K_KEY, B_KEY, KIND_KEY))
+        groups.setdefault(", ".join(f"{k}={v}" for k, v in extra) or "all", []).append(p)
+    return sorted(groups.items(), key=lambda kv: kv[0])
+
+
 def findings(points: list[dict]) -> list[dict]:
-    """Each finding × world: the paper's claim, the verdict and the measured numbers."""
+    """Each finding × world × regime: the paper's claim, the verdict and the measured numbers."""
     have = set(worlds(points))
     out = []
-    for f in FINDINGS:
-        for env in ([WORLD_OF[f.id]] if f.id in WORLD_OF else ALL_WORLDS):
-            if env not in have:
-                verdict, text = NOT_MEASURED, f"{env} not in the sweep"
-            else:
-                verdict, text = f.check(points, env)
-            out.append({"id": f.id, "world": env, "paper": f.paper, "verdict": verdict,
-                        "measured": text})
+    for regime, pts in regimes(points) or [("all", [])]:
+        for f in FINDINGS:
+            for env in ([WORLD_OF[f.id]] if f.id in WORLD_OF else ALL_WORLDS):
+                if env not in have:
+                    verdict, text = NOT_MEASURED, f"{env} not in the sweep"
+                else:
+                    verdict, text = f.check(pts, env)
+                out.append({"id": f.id, "world": env, "regime": regime, "paper": f.paper,
+                            "verdict": verdict, "measured": text})
     return out
 
 
@@ -366,9 +390,13 @@ def figures(rows: list[dict], points: list[dict], sweep_dir: Path, out: Path) ->
     envs = worlds(points)
     if not envs:
         return names
-    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
-    for ax, env in zip(axes[0], envs, strict=True):
-        fig.colorbar(_heat(ax, _per_kb(points, env), "ucr_mean", f"{env}: mean UCR"), ax=ax)
+    regs = regimes(points)
+    fig, axes = plt.subplots(len(regs), len(envs), figsize=(5 * len(envs), 4 * len(regs)),
+                             squeeze=False)
+    for i, (regime, pts) in enumerate(regs):
+        for j, env in enumerate(envs):
+            fig.colorbar(_heat(axes[i][j], _per_kb(pts, env), "ucr_mean",
+                               f"{env}: mean UCR ({regime})"), ax=axes[i][j])
     save(fig, "ucr_heatmap.png")
 
     fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
@@ -392,22 +420,29 @@ def figures(rows: list[dict], points: list[dict], sweep_dir: Path, out: Path) ->
         ax.set_title(f"{env}: KTC vs KER", fontsize=9)
     save(fig, "ktc_vs_ker.png")
 
-    fig, axes = plt.subplots(2, len(envs), figsize=(5 * len(envs), 7.5), squeeze=False)
-    for j, env in enumerate(envs):
-        pts = _per_kb(points, env)
-        fig.colorbar(_heat(axes[0][j], pts, "final_success", f"{env}: final success %", "{:.0f}",
-                           100.0), ax=axes[0][j])
-        fig.colorbar(_heat(axes[1][j], pts, "energy_learn_kj", f"{env}: learning energy kJ",
-                           "{:.0f}"), ax=axes[1][j])
+    fig, axes = plt.subplots(2 * len(regs), len(envs), figsize=(5 * len(envs), 7.5 * len(regs)),
+                             squeeze=False)
+    for i, (regime, rpts) in enumerate(regs):
+        for j, env in enumerate(envs):
+            pts = _per_kb(rpts, env)
+            fig.colorbar(_heat(axes[2 * i][j], pts, "final_success",
+                               f"{env}: final success % ({regime})", "{:.0f}", 100.0),
+                         ax=axes[2 * i][j])
+            fig.colorbar(_heat(axes[2 * i + 1][j], pts, "energy_learn_kj",
+                               f"{env}: learning energy kJ ({regime})", "{:.1f}"),
+                         ax=axes[2 * i + 1][j])
     save(fig, "success_energy_kb.png")
 
     fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
-        for kind in ("per", "uniform"):
-            pts = [p for p in _select(points, env=env) if p.get(KIND_KEY) == kind]
-            m = _grid_means(pts, B_KEY, "final_success")
-            if m:
-                ax.plot(list(m), [100 * v for v in m.values()], marker="o", label=kind)
+        for regime, rpts in regs:
+            for kind in ("per", "uniform"):
+                pts = [p for p in _select(rpts, env=env) if p.get(KIND_KEY) == kind]
+                m = _grid_means(pts, B_KEY, "final_success")
+                if m:
+                    ax.plot(list(m), [100 * v for v in m.values()], marker="o",
+                            ls="-" if kind == "per" else "--",
+                            label=kind if len(regs) == 1 else f"{kind}, {regime}")
         ax.set_xscale("log", base=2)
         ax.set_xlabel("b")
         ax.set_ylabel("final success % (mean over K, seeds)")
@@ -448,15 +483,18 @@ def markdown(rows, points, spear, finds, figs) -> str:
     lines = ["# Sweep report", "",
              f"{len(rows)} finished trials, {len(points)} configurations (mean over seeds).", "",
              "## Findings of the paper against this sweep", "",
-             "| finding | world | verdict | measured |", "|---|---|---|---|"]
-    lines += [f"| {f['paper']} | {f['world']} | **{f['verdict']}** | {f['measured']} |" for f in finds]
-    lines += ["", "## Spearman ρ of final success (one point per configuration, PER, KER at the "
-              "converged stage)", "", "| world | with | ρ | p | 95 % bootstrap CI | n |",
-              "|---|---|---|---|---|---|"]
-    for env, res in spear.items():
-        for name, r in res.items():
-            ci = f"[{r['lo']:+.2f}, {r['hi']:+.2f}]" if r["lo"] is not None else "–"
-            lines.append(f"| {env} | {name} | {_fmt(r['rho'], d=2)} | {_fmt(r['p'], d=3)} | {ci} | {r['n']} |")
+             "| finding | world | regime | verdict | measured |", "|---|---|---|---|---|"]
+    lines += [f"| {f['paper']} | {f['world']} | {f['regime']} | **{f['verdict']}** | {f['measured']} |"
+              for f in finds]
+    lines += ["", "## Spearman ρ of final success (one point per (K, b) configuration, PER, KER at "
+              "the converged stage)", "", "| world | regime | with | ρ | p | 95 % bootstrap CI | n |",
+              "|---|---|---|---|---|---|---|"]
+    for regime, per_env in spear.items():
+        for env, res in per_env.items():
+            for name, r in res.items():
+                ci = f"[{r['lo']:+.2f}, {r['hi']:+.2f}]" if r["lo"] is not None else "–"
+                lines.append(f"| {env} | {regime} | {name} | {_fmt(r['rho'], d=2)} "
+                             f"| {_fmt(r['p'], d=3)} | {ci} | {r['n']} |")
     lines += ["", "## Configurations", "",
               "| " + " | ".join(keys) + " | seeds | final success % | UCR | KER (conv.) | KTC | learning energy kJ |",
               "|" + "---|" * (len(keys) + 6)]
@@ -472,7 +510,7 @@ def build_report(sweep_dir: str | Path, out: str | Path) -> dict:
     sweep_dir, out = Path(sweep_dir), Path(out)
     rows = load_rows(sweep_dir)
     points = configurations(rows)
-    spear = spearman_table(points)
+    spear = {regime: spearman_table(pts) for regime, pts in regimes(points)}
     finds = findings(points)
     figs = figures(rows, points, sweep_dir, out)
     (out / "report.md").write_text(markdown(rows, points, spear, finds, figs))
