@@ -39,7 +39,7 @@ def execute_trial(base: str, overrides: list[str], run_dir: str) -> dict:
     "curves", "wall_s"} or {"status": "failed", "error", "traceback"}. Never raises."""
     for var in THREAD_VARS:
         os.environ.setdefault(var, "1")
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     try:
         from fedhub import config
         from fedhub import run as run_mod
@@ -53,10 +53,12 @@ def execute_trial(base: str, overrides: list[str], run_dir: str) -> dict:
         row["wall_s"] = float(summary.get("wall_time_s", time.time() - t0))
         if summary.get("stopped"):
             raise RuntimeError(f"the run stopped after {summary.get('rounds')} rounds")
-        return {"status": "ok", "row": row, "curves": curves, "wall_s": time.time() - t0}
+        return {"status": "ok", "row": row, "curves": curves, "wall_s": time.time() - t0,
+                "cpu_s": time.process_time() - c0}
     except BaseException as exc:  # noqa: BLE001 - a trial's failure is data, not a crash
         return {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
-                "traceback": traceback.format_exc(limit=8), "wall_s": time.time() - t0}
+                "traceback": traceback.format_exc(limit=8), "wall_s": time.time() - t0,
+                "cpu_s": time.process_time() - c0}
 
 
 def _result_path(out: Path, trial: Trial) -> Path:
@@ -126,7 +128,7 @@ def write_tables(spec: Spec, out: Path) -> list[dict]:
 
 
 class LocalEngine:
-    """Trials in a pool of worker processes (spawned once, each runs trials one after another)."""
+    """Trials in a pool of worker processes (started once, each runs trials one after another)."""
 
     def __init__(self, workers: int):
         self.workers = max(1, int(workers))
@@ -135,7 +137,12 @@ class LocalEngine:
         for var in THREAD_VARS:  # inherited by the spawned workers before they import numpy
             os.environ.setdefault(var, "1")
         queue = list(jobs)
-        ctx = mp.get_context("spawn")
+        # Workers fork from one forkserver that imported torch and the roles once (instead of
+        # every worker importing them); no fork of this process, whose progress bar runs a thread.
+        from fedhub import run as run_mod
+
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["fedhub.study.sweep", *run_mod.preload_modules()])
         while queue:
             with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(queue)),
                                         mp_context=ctx) as pool:

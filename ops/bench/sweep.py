@@ -1,0 +1,93 @@
+"""Benchmark of `fedhub sweep` (local engine): throughput, CPU use and overhead over doing it by hand.
+
+- `trials_per_min`: trials finished per minute by a sweep with one worker per core;
+- `cpu_utilisation`: busy cores / cores during that sweep: the CPU time (user + system) the
+  worker processes spent in the trials (each trial's `cpu_s` in its result.json) over wall time ×
+  cores (target ≥ 0.85); on a machine shared with other work it cannot reach what is not free;
+- `overhead`: a one-worker sweep's wall time over running the same trials back to back by hand,
+  one `fedhub up CONFIG --mode local --no-tui --set ...` after the other, minus 1 (target ≤ 5 %).
+  Negative means the sweep is faster (its worker imports torch once, not once per trial).
+
+The trials are the smoke config (2 clusters × 8 UAVs); `--quick` runs 4 of 6 rounds (< 1 min).
+Prints one JSON object as the last line.
+
+    .venv/bin/python ops/bench/sweep.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from fedhub.study import spec as spec_mod
+from fedhub.study import sweep
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _spec(tmp: Path, seeds: list[int], rounds: int) -> spec_mod.Spec:
+    p = tmp / "bench.yaml"
+    p.write_text(yaml.safe_dump({
+        "name": "bench", "base": str(ROOT / "configs" / "smoke.yaml"),
+        "set": {"run.rounds": rounds, "replay.log_experience": False},
+        "grid": {"protocol.b": [8, 16]}, "seeds": seeds}))
+    return spec_mod.load_spec(p)
+
+
+def by_hand(s: spec_mod.Spec, root: Path) -> float:
+    fedhub = Path(sys.executable).with_name("fedhub")
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    t0 = time.perf_counter()
+    for t in s.trials():
+        cmd = [str(fedhub), "up", t.base, "--mode", "local", "--no-tui", "--run-dir",
+               str(root / t.id)]
+        for o in t.overrides:
+            cmd += ["--set", o]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    return time.perf_counter() - t0
+
+
+def timed_sweep(s: spec_mod.Spec, out: Path, workers: int) -> tuple[float, float]:
+    """(wall s, CPU s the workers spent in the trials) of one sweep."""
+    t0 = time.perf_counter()
+    stats = sweep.run_sweep(s, out, sweep.LocalEngine(workers), progress=False, echo=lambda m: None)
+    wall = time.perf_counter() - t0
+    if stats["failed"]:
+        raise SystemExit(f"bench: trials failed: {stats['failed']}")
+    return wall, sum(float(sweep.read_result(out, t)["cpu_s"]) for t in s.trials())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="4 trials of 6 rounds (< 1 min)")
+    args = ap.parse_args(argv)
+    seeds, rounds = ([0, 1], 6) if args.quick else ([0, 1, 2, 3], 12)
+    cores = os.cpu_count() or 1
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        s = _spec(tmp, seeds, rounds)
+        n = len(s.trials())
+        hand = by_hand(s, tmp / "hand")
+        one, _ = timed_sweep(s, tmp / "one", 1)
+        wall, cpu = timed_sweep(s, tmp / "par", cores)
+    res = {"trials": n, "rounds": rounds, "cores": cores,
+           "trials_per_min": round(60.0 * n / wall, 2),
+           "cpu_utilisation": round(cpu / (wall * cores), 3),
+           "overhead": round(one / hand - 1.0, 3),
+           "by_hand_s": round(hand, 2), "sweep_1_worker_s": round(one, 2),
+           "sweep_parallel_s": round(wall, 2), "load_1min": round(os.getloadavg()[0], 2)}
+    print(f"{n} trials: by hand {hand:.1f} s, sweep 1 worker {one:.1f} s, {cores} workers {wall:.1f} s")
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
