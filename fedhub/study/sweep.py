@@ -285,9 +285,9 @@ class _Bar:
         self.failed += 0 if ok else 1
         self.progress.update(self.task, advance=1, running=len(self.running), failed=self.failed)
         if self.enabled and not self.console.is_terminal:
-            self.console.print(f"sweep: {self.progress.tasks[0].completed:.0f}/"
-                               f"{self.progress.tasks[0].total:.0f} done ({trial.id}), "
-                               f"{len(self.running)} running, {self.failed} failed")
+            task = self.progress.tasks[0]
+            self.console.print(f"sweep: {task.completed:.0f}/{task.total:.0f} done ({trial.id}), "
+                               f"{len(self.running)} running, {self.failed} failed", soft_wrap=True)
 
     def print(self, msg: str) -> None:
-        self.console.print(msg)
+        self.console.print(msg, soft_wrap=True)
