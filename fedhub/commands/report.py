@@ -23,6 +23,6 @@ def run(args) -> int:
 
     res = build_report(args.dir, args.out)
     for f in res["findings"]:
-        print(f"{f['verdict']:>15}  {f['world']:8} {f['paper']}: {f['measured']}")
+        print(f"{f['verdict']:>15}  {f['world']:8} {f['regime']}: {f['paper']}: {f['measured']}")
     print(f"fedhub report: {Path(args.out) / 'report.md'} and {len(res['figures'])} figures")
     return 0

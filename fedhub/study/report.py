@@ -238,10 +238,10 @@ def _check_rho(target: float):
             return NOT_MEASURED, "needs ≥ 3 configurations with KER"
         text = (f"ρ = {res['rho']:+.2f} (p = {res['p']:.2g}, 95 % CI [{res['lo']:+.2f}, "
                 f"{res['hi']:+.2f}], n = {res['n']})")
-        if res["rho"] >= target / 2 and res["rho"] > 0:
+        significant = res["p"] is not None and res["p"] < 0.05
+        if res["rho"] >= target / 2 and significant:
             return REPRODUCED, text
-        return (OPPOSITE if res["rho"] < 0 and res["hi"] is not None and res["hi"] < 0
-                else NOT_REPRODUCED), text
+        return (OPPOSITE if res["rho"] < 0 and significant else NOT_REPRODUCED), text
     return check
 
 
