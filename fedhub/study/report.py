@@ -368,11 +368,12 @@ def _heat(ax, pts, col, title, fmt="{:.2f}", scale=1.0):
     ax.set_xlabel("b (minibatch size)")
     ax.set_ylabel("K (active learners)")
     ax.set_title(title, fontsize=9)
+    mid = np.nanmean([np.nanmin(grid), np.nanmax(grid)]) if np.isfinite(grid).any() else 0.0
     for i in range(len(ks)):
         for j in range(len(bs)):
             if np.isfinite(grid[i, j]):
                 ax.text(j, i, fmt.format(grid[i, j]), ha="center", va="center", fontsize=7,
-                        color="white")
+                        color="white" if grid[i, j] < mid else "black")
     return im
 
 

@@ -96,7 +96,7 @@ def resolve_base(base: str, spec_dir: Path) -> str:
     built-in config name (`fedhub.config.builtin_path` once it exists). One place to change."""
     for cand in (Path(base), spec_dir / base):
         if cand.is_file():
-            return str(cand)
+            return str(cand.resolve())  # absolute: workers (and Ray tasks) may run elsewhere
     from fedhub import config
 
     resolver = getattr(config, "builtin_path", None) or getattr(config, "resolve_builtin", None)
@@ -170,11 +170,11 @@ def parse_spec(data: Any, path: Path, *, validate: bool = True) -> Spec:
     return spec
 
 
-def trial_config(trial: Trial):
-    """The trial's validated `fedhub.config.Config` (local mode)."""
+def trial_config(base: str, overrides) -> object:
+    """A trial's validated `fedhub.config.Config`: the base with its overrides, in local mode."""
     from fedhub import config
 
-    return config.load(trial.base, [*trial.overrides, "runtime.mode=local"])
+    return config.load(base, [*overrides, "runtime.mode=local"])
 
 
 def check_trials(spec: Spec) -> None:
@@ -187,6 +187,6 @@ def check_trials(spec: Spec) -> None:
             raise SpecError(f"{spec.path}: trials {t.grid} and {ids[t.id].grid} get the same id {t.id}")
         ids[t.id] = t
         try:
-            trial_config(t)
+            trial_config(t.base, t.overrides)
         except config.ConfigError as exc:
             raise SpecError(f"{spec.path}: trial {t.id}: {exc}") from None

@@ -41,11 +41,11 @@ def execute_trial(base: str, overrides: list[str], run_dir: str) -> dict:
         os.environ.setdefault(var, "1")
     t0, c0 = time.time(), time.process_time()
     try:
-        from fedhub import config
         from fedhub import run as run_mod
         from fedhub.study.results import summarize, trial_rows
+        from fedhub.study.spec import trial_config
 
-        cfg = config.load(base, [*overrides, "runtime.mode=local"])
+        cfg = trial_config(base, overrides)
         rd = run_mod.new_run_dir(cfg, run_dir)
         summary = run_mod.train(cfg, rd)
         row = summarize(trial_rows(rd), int(cfg.run.rounds), cfg.env.name)
