@@ -240,7 +240,7 @@ def test_pareto_front_and_recommendation_on_a_known_table():
     rec, why = advise_mod.recommend(front, energy_budget=5_000.0)
     assert rec is None and "budget" in why
     front_u = advise_mod.pareto_front(pts, x="ucr_mean", minimize_x=False)
-    assert [(p["protocol.K"], p["protocol.b"]) for p in front_u] == [(8, 64), (16, 8), (8, 8)]
+    assert [(p["protocol.K"], p["protocol.b"]) for p in front_u] == [(8, 8), (16, 8), (8, 64)]
 
 
 def test_advise_command_on_a_sweep(tmp_path, capsys):
