@@ -56,7 +56,7 @@ class ClusterHead:
 
         def make_buffer():
             return replay.make_replay(r.kind, r.capacity, self.schema, alpha=r.alpha, beta=r.beta0,
-                                      eps=r.eps)
+                                      eps=r.eps, insert_priority=r.insert_priority)
 
         store_dir = rundir.replay_dir(run_dir, self.cluster) if run_dir else None
         self.store = experience.ExperienceStore(make_buffer, store_dir, fsync=r.log_fsync,
@@ -152,7 +152,10 @@ class ClusterHead:
         else:
             table, ep, events = self._collect(plan, theta, eps)
         used = len(table["action"]) if table else 0
-        slots = self.store.add(t, table, ep)
+        insert_td = None
+        if pend is None and used:
+            insert_td = self._insert_td(table, theta, target, t)
+        slots = self.store.add(t, table, ep, insert_td=insert_td)
         # E_fly: each explorer UAV's flight energy for the transitions it delivered.
         if used:
             uavs, inv = np.unique(table["uav"], return_inverse=True)
@@ -202,6 +205,16 @@ class ClusterHead:
         self._last = (t, reply)
         return reply
 
+    def _insert_td(self, table: dict, theta: dict, target: dict, t: int):
+        """|δ| of the new transitions under the round's θ (replay.insert_priority = td, PER only;
+        one extra learner call per round), else None. Logged with the transitions, so a rebuilt
+        buffer inserts them at the same priorities."""
+        if getattr(self.buffer, "insert_priority", None) != "td":
+            return None
+        data = {c: np.asarray(table[c])[None] for c in UPDATE_COLUMNS}
+        [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner", t)
+        return np.asarray(td, np.float64).reshape(-1)
+
     # ---- diagnostics ---------------------------------------------------------------------------
 
     def diagnose(self, round_: int, theta: dict, target: dict, stage: str) -> dict:
@@ -219,12 +232,11 @@ class ClusterHead:
         data = {c: s.data[c] for c in UPDATE_COLUMNS}
         [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner",
                             int(round_))
-        subset, td_sub = metrics.high_td_subset(s.indices, td, p=p.high_td_p, return_td=True)
         cols = self.buffer.gather(np.arange(n))
         kappa_all = np.asarray(envs.key_indicator(self.cfg.env.name, cols, stage), bool)
-        kappa_sub = kappa_all[np.asarray(subset, np.int64)]
-        return Diagnosis(self.cluster, int(round_), stage, float(metrics.ker(kappa_sub, kappa_all)),
-                         float(metrics.ktc(kappa_sub, td_sub)), int(len(subset)),
+        k, c, size = metrics.ker_ktc(s.indices, np.asarray(td).reshape(s.indices.shape), kappa_all,
+                                     p=p.high_td_p, estimator=p.ker_estimator)
+        return Diagnosis(self.cluster, int(round_), stage, float(k), float(c), size,
                          float(kappa_all.mean())).to_wire()
 
     # ---- snapshots -----------------------------------------------------------------------------

@@ -37,6 +37,8 @@ __all__ = ["ExperienceStore", "LOG_NAME", "RoundLog", "load_round", "read_rounds
 LOG_NAME = "experience.log"
 SNAPSHOTS_KEPT = 2
 _EP = "ep/"
+#: The column of a `collected` record holding the |δ| its transitions were inserted with.
+INSERT_TD = "insert_td_abs"
 
 
 @dataclass
@@ -187,7 +189,8 @@ class ExperienceStore:
         slots = np.zeros(0, np.int64)
         if len(r.transitions.get("action", ())):
             schema = self.buffer.schema
-            slots = self.buffer.add({k: v for k, v in r.transitions.items() if k in schema})
+            slots = self.buffer.add({k: v for k, v in r.transitions.items() if k in schema},
+                                    td_abs=r.transitions.get(INSERT_TD))
         if len(r.episodes.get("episode_id", ())):
             cols = {k: v for k, v in r.episodes.items() if k != "episode_id"}
             self.buffer.update_episodes(r.episodes["episode_id"], **cols)
@@ -206,13 +209,18 @@ class ExperienceStore:
             return self._pending
         return None
 
-    def add(self, t: int, table: dict[str, np.ndarray], episodes: dict[str, np.ndarray]) -> np.ndarray:
-        """Log round t's transitions (unless they are the pending, logged ones) and apply them."""
+    def add(self, t: int, table: dict[str, np.ndarray], episodes: dict[str, np.ndarray],
+            insert_td: np.ndarray | None = None) -> np.ndarray:
+        """Log round t's transitions (unless they are the pending, logged ones) and apply them.
+        `insert_td`: the |δ| that sets their priorities at insertion (`insert_priority: td`),
+        logged with them."""
         t = int(t)
         if t != self.last_round + 1:
             raise ValueError(f"round {t} after committed round {self.last_round}: rounds run in order")
         pend = self.pending(t)
         if pend is None:
+            if insert_td is not None:
+                table = {**table, INSERT_TD: np.asarray(insert_td, np.float64)}
             if self._log is not None:
                 self._log.append(explog.COLLECTED, t, {**table, **{_EP + k: v for k, v in episodes.items()}})
             pend = RoundLog(t, dict(table), dict(episodes), None)
