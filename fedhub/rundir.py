@@ -9,10 +9,16 @@ shown to people counts from 1):
     metrics.jsonl              per round one `ClusterRow` per cluster, then one `GlobalRow`
     diagnostics.jsonl          `DiagnosticsRow`: KER/KTC per cluster at diagnostic rounds
     events.jsonl, actors.json  the runtime's events and actor table (plus our event kinds)
-    checkpoints/round-<t>/     global.npz, global.json, cluster-<c>.npz, driver.json
-    checkpoints/latest.json    {round, dir} of the newest complete checkpoint, written last
-    replay/c<c>/round-<t>.npz  the cluster heads' durable experience log
+    state/                     the global server's per-round commit: global.npz, global.json,
+                               manifest.json (what a restarted server continues from)
+    checkpoints/round-<t>/     global.npz, global.json, driver.json, manifest.json
+    checkpoints/latest.json    {round, dir} of the checkpoint written last
+    replay/c<c>/               experience.log (fedhub.explog) and snapshot-<t>.npz
     summary.json               `Summary`, at the end, on a graceful stop and on failure
+    .lock                      flock of the job that holds the run dir (its pid inside)
+
+A folder of files is complete when its files match its `manifest.json` (sizes and sha256,
+written last): resume and a restarted server only ever continue from a complete one.
 
 JSON-lines files are append-only, one flushed line per row, `null` for anything not measured
 (JSON has no NaN). Readers tolerate a torn last line (a writer mid-line or a crash). Every other
