@@ -233,3 +233,25 @@ def test_verify_catches_a_transition_logged_twice(tmp_path):
     rep = verify.verify(tmp_path)
     assert not rep.ok and any("more than once" in p for p in rep.problems)
     assert np.asarray(r0.transitions["episode_id"]).size == cfg.protocol.budget
+
+
+def test_giving_up_ends_the_run_cleanly_naming_the_actor(tmp_path):
+    # Prepare: no restarts allowed; kill a cluster head mid-round
+    cfg = config.load(SMOKE, FAST + ["runtime.restart_intensity=0"])
+
+    def on_dispatch(t, system, topo):
+        if t == 1:
+            system.kill("cluster-head-c1")
+
+    # Execute
+    with pytest.raises(Exception) as e:
+        run.train(cfg, tmp_path, on_dispatch=on_dispatch)
+    # Assert: the error and the run dir say which actor gave up and why; the completed rounds
+    # are kept (rows and state) for --resume
+    assert "cluster-head-c1" in str(e.value) and "gave up" in str(e.value)
+    summary = json.loads((tmp_path / rundir.SUMMARY).read_text())
+    assert summary["stopped"] and "cluster-head-c1" in summary["error"]
+    gave = [x for x in _events(tmp_path) if x["kind"] == "actor_gave_up"]
+    assert [x["name"] for x in gave] == ["cluster-head-c1"] and "intensity" in gave[0]["reason"]
+    assert any(x["kind"] == "run_failed" for x in _events(tmp_path))
+    assert rundir.global_round(rundir.state_dir(tmp_path)) == 0
