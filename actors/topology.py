@@ -53,6 +53,23 @@ def learner_name(c: int, i: int) -> str:
     return f"learner-c{c}-{i}"
 
 
+#: How much of a node's custom resource one actor takes: any number of actors fit on the node.
+RESOURCE_SHARE = 0.001
+
+
+def placement(system, cfg: dict, cluster: int | None) -> dict:
+    """Spawn options that place cluster `cluster`'s actors (None: the global server), from the
+    config's `placement:` section; ray mode only (other modes: none)."""
+    if getattr(system, "mode", "") != "ray":
+        return {}
+    pl = cfg.get("placement") or {}
+    out: dict = {"scheduling": pl.get("strategy", "pack")}
+    res = (pl.get("cluster_resources") or {}).get(str(cluster)) if cluster is not None else None
+    if res:
+        out["resources"] = {res: RESOURCE_SHARE}
+    return out
+
+
 def build(system, cfg: dict, run_dir: str | None, timeout: float = 120.0) -> Topology:
     """Spawn the whole topology of `cfg` (a `config.to_dict` mapping) on `system` and connect it."""
     from fedhub import runtime as rt
@@ -75,7 +92,8 @@ def build(system, cfg: dict, run_dir: str | None, timeout: float = 120.0) -> Top
             uid = c * n_exp + i
             row.append(system.spawn(Explorer, name=explorer_name(c, i),
                                     args=(env_name, env_params, n_envs, uavs_per_env, seed, uid),
-                                    restart=restart, labels={"role": "explorer", "cluster": str(c)}))
+                                    restart=restart, labels={"role": "explorer", "cluster": str(c)},
+                                    **placement(system, cfg, c)))
         explorers.append(row)
     spec = rt.get(explorers[0][0].spec.remote(), timeout=timeout)
 
@@ -85,16 +103,19 @@ def build(system, cfg: dict, run_dir: str | None, timeout: float = 120.0) -> Top
             system.spawn(Learner, name=learner_name(c, i),
                          args=(spec["obs_dim"], spec["n_actions"], cfg["dqn"],
                                int(cfg["protocol"]["local_steps"]), int(rtc["torch_threads"])),
-                         restart=restart, labels={"role": "learner", "cluster": str(c)})
+                         restart=restart, labels={"role": "learner", "cluster": str(c)},
+                         **placement(system, cfg, c))
             for i in range(int(top["learner_procs"]))])
     # The cluster heads and the server hold the run's state (replay, θ): a restart would lose it,
     # so they are not restarted; the driver resumes from the last checkpoint instead.
     no_restart = rt.Restart(intensity=0)
     heads = [system.spawn(ClusterHead, name=f"cluster-head-c{c}", args=(c, cfg, spec, run_dir),
-                          restart=no_restart, labels={"role": "cluster_head", "cluster": str(c)})
+                          restart=no_restart, labels={"role": "cluster_head", "cluster": str(c)},
+                          **placement(system, cfg, c))
              for c in range(n_clusters)]
     server = system.spawn(GlobalServer, name="global-server", args=(cfg, spec), restart=no_restart,
-                          labels={"role": "global_server", "cluster": ""})
+                          labels={"role": "global_server", "cluster": ""},
+                          **placement(system, cfg, None))
     rt.get([h.connect.remote(explorers[c], learners[c]) for c, h in enumerate(heads)], timeout=timeout)
     rt.get(server.connect.remote(heads), timeout=timeout)
     return Topology(server, heads, explorers, learners, spec)

@@ -162,8 +162,15 @@ class EnergyConfig:
 class RuntimeConfig:
     """How the actors run."""
 
-    mode: str = F("process", "process: one OS process per actor; local: all in this process",
-                  choices=("process", "local"))
+    mode: str = F("process", "process: one OS process per actor; local: all in this process; "
+                  "ray: Ray actors (pip install 'fedhub[ray]')", choices=("process", "local", "ray"))
+    ray_address: str | None = F(None, "ray mode: cluster to join ('auto' or host:port); "
+                                "none: start a local Ray instance and stop it at the end")
+    transport: str = F("ipc", "process mode: actor endpoints on ipc (one host) or tcp (across hosts)",
+                       choices=("ipc", "tcp"))
+    host: str = F("127.0.0.1", "process mode, tcp: the address actors bind and advertise")
+    curve_keys: str | None = F(None, "process mode, tcp: key dir from `fedhub keys DIR` (CURVE "
+                               "authentication and encryption); none: plain tcp")
     heartbeat_interval_s: float = F(0.5, "actor heartbeat interval, s", gt=0.0, le=60.0)
     liveness: int = F(6, "missed heartbeats before an actor is declared dead", ge=1, le=1000)
     max_restarts: int = F(3, "restarts per actor before it is given up", ge=0, le=1000)
@@ -173,6 +180,18 @@ class RuntimeConfig:
                           choices=("forkserver", "spawn"))
     call_timeout_s: float = F(120.0, "timeout of one actor call, s", gt=0.0)
     retry_attempts: int = F(3, "re-sends of a call whose actor died (after its restart)", ge=0, le=100)
+
+
+@dataclass
+class PlacementConfig:
+    """Where actors go in ray mode (ignored by the other modes)."""
+
+    strategy: str = F("pack", "pack: Ray's default (fill a node first); spread: across nodes",
+                      choices=("pack", "spread"))
+    cluster_resources: dict = F(doc="cluster index -> a Ray custom resource name: every actor of "
+                                "that cluster needs it, so the cluster lives on the node(s) that "
+                                "offer it (e.g. {'1': 'node_b'} with `ray start --resources`)",
+                                factory=dict)
 
 
 @dataclass
@@ -188,6 +207,7 @@ class Config:
     explore: ExploreConfig = F(doc="ε-greedy exploration schedule", factory=ExploreConfig)
     energy: EnergyConfig = F(doc="energy profiles and distances", factory=EnergyConfig)
     runtime: RuntimeConfig = F(doc="actor runtime", factory=RuntimeConfig)
+    placement: PlacementConfig = F(doc="actor placement on a Ray cluster", factory=PlacementConfig)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -377,6 +397,15 @@ def _check_cross(cfg: Config) -> None:
                           f"{e.eps_start}")
     if p.diag_samples < p.b:
         raise ConfigError("protocol.diag_samples", f"got {p.diag_samples}, must be ≥ protocol.b = {p.b}")
+    rt = cfg.runtime
+    if rt.curve_keys is not None and rt.transport != "tcp":
+        raise ConfigError("runtime.curve_keys", f"got {rt.curve_keys!r}, needs runtime.transport = "
+                          f"'tcp' (got {rt.transport!r}; ipc is protected by its 0700 directory)")
+    for key, res in cfg.placement.cluster_resources.items():
+        if not str(key).isdigit() or int(key) >= t.clusters or not isinstance(res, str) or not res:
+            raise ConfigError(f"placement.cluster_resources.{key}",
+                              f"got {key!r}: {res!r}, need a cluster index 0..{t.clusters - 1} "
+                              "mapped to a Ray custom resource name")
 
 
 def from_dict(data: Any, *, check_env: bool = True) -> Config:

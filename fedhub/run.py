@@ -185,10 +185,14 @@ def _init_system(run_dir: Path, cfg: config_mod.Config):
     from fedhub import runtime as rt
 
     r = cfg.runtime
+    options = {}
+    if r.mode == "process":
+        options = dict(transport=r.transport, host=r.host, curve_keys=r.curve_keys)
+    elif r.mode == "ray":
+        options = dict(ray_address=r.ray_address)
     return rt.init(str(run_dir), mode=r.mode, heartbeat_interval=r.heartbeat_interval_s,
                    heartbeat_liveness=r.liveness, start_method=r.start_method,
-                   preload=preload_modules(),
-                   threads_per_actor=r.torch_threads)
+                   preload=preload_modules(), threads_per_actor=r.torch_threads, **options)
 
 
 def train(cfg: config_mod.Config, run_dir: str | os.PathLike, *, resume: bool = False,

@@ -21,7 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config field, e.g. --set protocol.K=32 (repeatable)")
     parser.add_argument("--rounds", type=int, help="override run.rounds")
-    parser.add_argument("--mode", choices=("process", "local"), help="override runtime.mode")
+    parser.add_argument("--mode", choices=("process", "local", "ray"), help="override runtime.mode")
+    parser.add_argument("--ray-address", metavar="auto|HOST:PORT",
+                        help="ray mode: join this Ray cluster (default: start a local one)")
     parser.add_argument("--no-tui", action="store_true",
                         help="print one progress line per round instead of the live monitor")
     parser.add_argument("--run-dir", help="run directory (default: <run.runs_root>/<run.name>)")
@@ -73,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
         overrides.append(f"run.rounds={args.rounds}")
     if args.mode is not None:
         overrides.append(f"runtime.mode={args.mode}")
+    if args.ray_address is not None:
+        overrides.append(f"runtime.ray_address={args.ray_address}")
     if args.resume:
         if args.config or args.run_dir:
             return _fail("--resume RUN_DIR takes no CONFIG or --run-dir (the run dir has its config)")
@@ -88,6 +92,14 @@ def run(args: argparse.Namespace) -> int:
         cfg = config.load(config_path, overrides)
     except config.ConfigError as exc:
         return _fail(f"invalid config {config_path}: {exc}")
+
+    if cfg.runtime.mode == "ray":
+        from fedhub.runtime import ray_backend
+
+        try:
+            ray_backend.require_ray()
+        except ray_backend.RayMissing as exc:
+            return _fail(str(exc))
 
     from fedhub import run as run_mod
 

@@ -10,6 +10,8 @@ Domain-free: it knows nothing of RL or UAVs. See docs/runtime.md.
 
 from __future__ import annotations
 
+import sys
+
 from fedhub.runtime import actor, client, process
 from fedhub.runtime.client import Future, gather, get, retry, wait
 from fedhub.runtime.errors import (
@@ -39,12 +41,20 @@ def init(run_dir, mode: str = "process", **options) -> System:
     ("forkserver"|"spawn"), threads_per_actor, capture_output (child stdout/stderr to
     run_dir/logs/<name>.log), handle_signals.
     `mode="local"`: actors run in this process, same API (options ignored).
+    `mode="ray"`: every actor a named Ray actor (ray_backend.py; needs `pip install
+    'fedhub[ray]'`). Options: ray_address (None: start a local Ray instance, stopped at close;
+    "auto" or "host:port": join a cluster), num_cpus, heartbeat_interval, start_timeout,
+    threads_per_actor; the process-mode options are ignored.
     """
     if mode == "process":
         return ProcessSystem(run_dir, **options)
     if mode == "local":
         return LocalSystem(run_dir, **options)
-    raise ValueError(f"mode must be 'process' or 'local', got {mode!r}")
+    if mode == "ray":
+        from fedhub.runtime import ray_backend
+
+        return ray_backend.RaySystem(run_dir, **options)
+    raise ValueError(f"mode must be 'process', 'local' or 'ray', got {mode!r}")
 
 
 def emit(kind: str, **fields) -> None:
@@ -53,6 +63,11 @@ def emit(kind: str, **fields) -> None:
     if actor.emit_from_actor(kind, fields):
         return
     s = process.current()
+    ray_backend = sys.modules.get("fedhub.runtime.ray_backend")  # loaded only in ray mode
+    if s is None and ray_backend is not None:
+        s = ray_backend.current()
+        if s is None and ray_backend.emit_from_actor(kind, fields):
+            return
     if s is None and len(client.local_systems) == 1:
         s = next(iter(client.local_systems.values()))
     if s is None or s.closed:
