@@ -64,7 +64,8 @@ def placement(system, cfg: dict, cluster: int | None) -> dict:
         return {}
     pl = cfg.get("placement") or {}
     out: dict = {"scheduling": pl.get("strategy", "pack")}
-    res = (pl.get("cluster_resources") or {}).get(str(cluster)) if cluster is not None else None
+    res = ((pl.get("cluster_resources") or {}).get(str(cluster)) if cluster is not None
+           else pl.get("server_resource"))
     if res:
         out["resources"] = {res: RESOURCE_SHARE}
     return out

@@ -192,6 +192,8 @@ class PlacementConfig:
                                 "that cluster needs it, so the cluster lives on the node(s) that "
                                 "offer it (e.g. {'1': 'node_b'} with `ray start --resources`)",
                                 factory=dict)
+    server_resource: str | None = F(None, "a Ray custom resource the global server needs (none: "
+                                    "anywhere)")
 
 
 @dataclass
