@@ -265,6 +265,8 @@ def _check_leaf(path: str, tp: Any, value: Any, meta: dict) -> Any:
         return ConfigError(path, f"got {value!r}, {what}")
 
     if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
+        if value is None and type(None) in typing.get_args(tp):
+            return None  # an optional field (e.g. runtime.curve_keys) left unset
         tp = next(t for t in typing.get_args(tp) if t is not type(None))
     if tp is bool:
         if not isinstance(value, bool):

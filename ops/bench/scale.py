@@ -281,7 +281,8 @@ def main() -> int:
         "pss_mb_per_uav": round(pss / 2**20 / uavs, 3), "pss_mb_total": round(pss / 2**20, 1),
         "cpu_s_per_round_by_role": {k: round(v, 3) for k, v in sorted(cpu.items())},
         "cpu_s_per_round_per_cluster": round(
-            sum(v for k, v in cpu.items() if k != "global_server") / n_clusters, 3),
+            sum(v for k, v in cpu.items() if k not in ("global_server", "supervisor"))
+            / n_clusters, 3),
         "bytes_per_message": pure.bytes,
     }
     print(json.dumps(result))
