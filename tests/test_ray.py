@@ -128,3 +128,28 @@ def test_mode_ray_without_ray_installed_exits_2(tmp_path):
     assert p.returncode == 2, p.stderr
     assert "pip install 'fedhub[ray]'" in p.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_placement_section_is_checked_and_reaches_spawn():
+    from fedhub.actors import topology
+
+    # Prepare
+    cfg = config.load(SMOKE, ['placement.cluster_resources={"1": node_b}',
+                              "placement.strategy=spread", "placement.server_resource=node_a"])
+    d = config.to_dict(cfg)
+
+    class _Ray:
+        mode = "ray"
+
+    class _Proc:
+        mode = "process"
+
+    # Execute / Assert: cluster 1 needs node_b, cluster 0 nothing, the server node_a ...
+    assert topology.placement(_Ray(), d, 1) == {"scheduling": "spread",
+                                                 "resources": {"node_b": topology.RESOURCE_SHARE}}
+    assert topology.placement(_Ray(), d, 0) == {"scheduling": "spread"}
+    assert topology.placement(_Ray(), d, None)["resources"] == {"node_a": topology.RESOURCE_SHARE}
+    # ... other modes get no placement options, and a cluster that does not exist is an error.
+    assert topology.placement(_Proc(), d, 1) == {}
+    with pytest.raises(config.ConfigError, match="placement.cluster_resources.5"):
+        config.load(SMOKE, ['placement.cluster_resources={"5": node_b}'])

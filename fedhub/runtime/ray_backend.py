@@ -68,6 +68,12 @@ def _buffers(bufs) -> list[np.ndarray]:
     return [b if isinstance(b, np.ndarray) else np.frombuffer(b, np.uint8) for b in bufs]
 
 
+def _unavailable(ray) -> tuple:
+    """Ray's "restarting, ask again" error (ActorUnavailableError, newer Rays only)."""
+    e = getattr(ray.exceptions, "ActorUnavailableError", None)
+    return (e,) if e is not None else ()
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0] if text else ''}"
@@ -264,7 +270,7 @@ class RayClient:
             try:
                 ray.get(self.actor(name)._fedhub_info.remote(), timeout=left)
                 return
-            except ray.exceptions.ActorUnavailableError:
+            except _unavailable(ray):
                 time.sleep(0.05)  # restarting: ask again
             except ray.exceptions.RayActorError:
                 raise ActorDiedError(name, "gave up (restart budget spent)") from None
@@ -412,7 +418,7 @@ class RaySystem(System):
                     continue
                 try:
                     info = ray.get(ref)
-                except ray.exceptions.ActorUnavailableError as exc:
+                except _unavailable(ray) as exc:
                     changed |= self._on_death(name, exc, permanent=False)
                 except ray.exceptions.RayActorError as exc:
                     changed |= self._on_death(name, exc, permanent=True)
