@@ -161,6 +161,7 @@ class _EventSink:
         return out
 
 
+_CLOSE_WAIT_S = 5.0  # close(): how long a restarting actor may take to report back
 _SINK = "fedhub-events"  # the sink's Ray actor name (not a valid fedhub name: cannot clash)
 
 
@@ -480,7 +481,16 @@ class RaySystem(System):
 
     # -- closing -----------------------------------------------------------------------
     def close(self) -> None:
-        """Kill every actor (no restart) and, if this system started Ray, stop it."""
+        """Kill every actor (no restart) and, if this system started Ray, stop it.
+
+        An actor that is restarting gets up to `_CLOSE_WAIT_S` to answer first, so that its
+        `actor_restarted` event is in the run dir before the system stops."""
+        if self.closed:
+            return
+        deadline = time.monotonic() + _CLOSE_WAIT_S
+        while time.monotonic() < deadline and self._watcher.is_alive() and any(
+                r.state == "restarting" for r in list(self._records.values())):
+            time.sleep(0.05)
         with self._lock:
             if self.closed:
                 return

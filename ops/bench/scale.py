@@ -11,11 +11,14 @@ the durable log switched off so every round is a plain protocol round):
   ε-greedy from fedhub.rl.policy), the replay add / K-minibatch draw / priority update
   (fedhub.rl.replay), the batched K-learner update (fedhub.rl.dqn) and the cluster FedAvg, then
   the FedAvg over clusters (fedhub.rl.fedavg). System rounds and replay rounds alternate, so both
-  see the same machine load; `round_over_compute` = median of the paired ratios. Target ≤ 1.5;
+  see the same machine load; `round_over_compute` = median of the paired ratios (target
+  ≤ 1.5). On a shared box the replay's wall time includes waiting for a core, so its CPU time
+  (thread time) is reported too: `round_over_compute_cpu` = round time ÷ replay CPU time, and
+  `cpu_over_compute` = CPU-seconds of all processes per system round ÷ replay CPU time;
 - per role CPU-seconds per round (psutil cpu_times of each actor process) and the bytes of each
   link's messages per round (fedhub's codec, the exact frames sent), for docs/scale.md.
 Prints one JSON object as the last line. `--quick`: 2 measured pairs after one warm-up each
-(a round of this config is 4-10 s here, so --quick takes ~1 min, not less).
+(a round of this config is 7-10 s here, so --quick takes 1.5-2 min, not less).
 
     .venv/bin/python ops/bench/scale.py [--quick] [--config configs/scale_1024.yaml]
 """
@@ -250,7 +253,7 @@ def main() -> int:
         pss = max(peak)
         pure = PureCompute(cfg)
         pure.round()  # warm-up
-        sys_s, comp_s, parts, sup_cpu = [], [], [], 0.0
+        sys_s, comp_s, comp_cpu, parts, sup_cpu = [], [], [], [], 0.0
         cpu0 = cpu_by_role(system)
         for t in range(2, 2 + rounds):  # alternate: system round, replay round
             c0, t0 = time.process_time(), time.perf_counter()
@@ -258,9 +261,10 @@ def main() -> int:
             sys_s.append(time.perf_counter() - t0)
             sup_cpu += time.process_time() - c0
             cpu1 = cpu_by_role(system)  # (before the replay round: actors are idle during it)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             parts.append(pure.round())
             comp_s.append(time.perf_counter() - t0)
+            comp_cpu.append(time.thread_time() - c0)
     paired = [s / c for s, c in zip(sys_s, comp_s, strict=True)]
     cpu = {k: (cpu1.get(k, 0.0) - cpu0.get(k, 0.0)) / rounds for k in cpu1}
     cpu["supervisor"] = sup_cpu / rounds
@@ -273,9 +277,14 @@ def main() -> int:
         "round_s": round(statistics.median(sys_s), 3),
         "compute_s": round(statistics.median(comp_s), 3),
         "round_over_compute": round(statistics.median(paired), 3),
-        # All processes' CPU per round over the one-process compute: the messaging overhead in
-        # CPU, which the wall-clock ratio hides when the actors use both cores at once.
-        "cpu_over_compute": round(sum(cpu.values()) / statistics.median(comp_s), 3),
+        # The replay's own CPU time (its thread): what it takes on a free core. On a shared box
+        # the replay's wall time also counts waiting for a core; its CPU time does not.
+        "compute_cpu_s": round(statistics.median(comp_cpu), 3),
+        "round_over_compute_cpu": round(statistics.median(
+            s / c for s, c in zip(sys_s, comp_cpu, strict=True)), 3),
+        # All processes' CPU per round over the replay's CPU: the overhead in CPU, which the
+        # wall-clock ratio hides when the actors use both cores at once.
+        "cpu_over_compute": round(sum(cpu.values()) / statistics.median(comp_cpu), 3),
         "compute_parts_s": {k: round(statistics.median(p[k] for p in parts), 3)
                             for k in parts[0]},
         "pss_mb_per_uav": round(pss / 2**20 / uavs, 3), "pss_mb_total": round(pss / 2**20, 1),
