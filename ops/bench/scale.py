@@ -5,7 +5,7 @@ the durable log switched off so every round is a plain protocol round):
 - the whole topology in process mode; `round_s` = median `GlobalServer.run_round` time;
 - `pss_mb_per_uav`: peak PSS (psutil `memory_full_info().pss`, shared pages counted once)
   summed over this supervisor's process tree (itself, the forkserver, every actor), ÷ UAVs,
-  sampled every 0.25 s during one round after the warm-up, before the replay below allocates;
+  sampled every 0.25 s during the round after the warm-up, before the replay allocates;
 - the same rounds' pure compute, replayed in this process with no messaging, built from the
   library layers directly: per cluster the env steps that yield B transitions (fedhub.envs,
   ε-greedy from fedhub.rl.policy), the replay add / K-minibatch draw / priority update
@@ -17,8 +17,9 @@ the durable log switched off so every round is a plain protocol round):
   `cpu_over_compute` = CPU-seconds of all processes per system round ÷ replay CPU time;
 - per role CPU-seconds per round (psutil cpu_times of each actor process) and the bytes of each
   link's messages per round (fedhub's codec, the exact frames sent), for docs/scale.md.
-Prints one JSON object as the last line. `--quick`: 2 measured pairs after one warm-up each
-(a round of this config is 7-10 s here, so --quick takes 1.5-2 min, not less).
+Prints one JSON object as the last line. `--quick`: two system rounds and one replay round of
+warm-up, then one measured pair; a round of this config is 7-11 s here, so that is ~70 s, the
+one benchmark over a minute. `--rounds N`: N measured pairs (docs/benchmarks.md used 2).
 
     .venv/bin/python ops/bench/scale.py [--quick] [--config configs/scale_1024.yaml]
 """
@@ -217,14 +218,14 @@ def build_shared_learners(system, cfg: dict, pool: int):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="2 measured round pairs")
+    ap.add_argument("--quick", action="store_true", help="1 measured round pair (~70 s)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "scale_1024.yaml"))
     ap.add_argument("--learner-pool", type=int, default=0, metavar="N",
                     help="N Learner processes shared by all clusters (default 0: the config's "
                          "per-cluster learners, as `fedhub up` builds them)")
-    ap.add_argument("--rounds", type=int, help="measured round pairs (default 2 quick, 6 full)")
+    ap.add_argument("--rounds", type=int, help="measured round pairs (default 1 quick, 6 full)")
     args = ap.parse_args()
-    rounds = args.rounds or (2 if args.quick else 6)
+    rounds = args.rounds or (1 if args.quick else 6)
     from fedhub import runtime as rt
     from fedhub.actors import topology
 
@@ -241,7 +242,9 @@ def main() -> int:
         gs = topo.global_server
         rt.get(gs.run_round.remote(0), timeout=600)  # warm-up (torch's first calls, page-ins)
         n_procs = len(system.actors())
-        # Peak memory over one more round, before the replay below allocates in this process.
+        # Peak memory over one more round (round 0 does not reach it yet: the Learners' working
+        # sets still grow), before the replay below allocates anything in this process; the
+        # CPU of this round is not counted either (it is still above the steady state).
         peak = [tree_pss()]
         done = threading.Event()
         sampler = threading.Thread(target=lambda: [peak.append(tree_pss()) for _ in
