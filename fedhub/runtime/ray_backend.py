@@ -33,6 +33,8 @@ from __future__ import annotations
 import itertools
 import os
 import secrets
+import shutil
+import tempfile
 import threading
 import time
 import traceback
@@ -311,13 +313,18 @@ class RaySystem(System):
         self.start_timeout = float(start_timeout)
         self.threads_per_actor = int(threads_per_actor)
         self.owns_ray = not ray.is_initialized()
+        self._ray_tmp: str | None = None
         if self.owns_ray:
             env = {k: os.environ.get(k, "1") for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                        "MKL_NUM_THREADS")}
             kw = dict(namespace=self.namespace, include_dashboard=False, log_to_driver=False,
                       runtime_env={"env_vars": env})
             if ray_address is None:
-                ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1, **kw)
+                # A private temp dir (short: Ray's unix socket paths live in it), removed at
+                # close, so runs leave no session dirs behind in /tmp/ray.
+                self._ray_tmp = tempfile.mkdtemp(prefix="fedhub-ray-")
+                ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1,
+                         _temp_dir=self._ray_tmp, **kw)
             else:
                 ray.init(address=ray_address, **kw)
         self.client = RayClient(self.namespace, driver=True)
@@ -512,6 +519,8 @@ class RaySystem(System):
             client_mod.set_client(None)
         if self.owns_ray:
             self.ray.shutdown()
+        if self._ray_tmp is not None:
+            shutil.rmtree(self._ray_tmp, ignore_errors=True)
         global _open_system
         if _open_system is self:
             _open_system = None
