@@ -53,6 +53,23 @@ def learner_name(c: int, i: int) -> str:
     return f"learner-c{c}-{i}"
 
 
+#: How much of a node's custom resource one actor takes: any number of actors fit on the node.
+RESOURCE_SHARE = 0.001
+
+
+def placement(system, cfg, cluster: int | None) -> dict:
+    """Spawn options that place cluster `cluster`'s actors (None: the global server), from the
+    config's `placement:` section; ray mode only (other modes: none)."""
+    if getattr(system, "mode", "") != "ray":
+        return {}
+    pl = cfg.placement
+    out: dict = {"scheduling": pl.strategy}
+    res = (pl.cluster_resources or {}).get(str(cluster)) if cluster is not None else pl.server_resource
+    if res:
+        out["resources"] = {res: RESOURCE_SHARE}
+    return out
+
+
 def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
     """Spawn the whole topology of `cfg` (a `fedhub.config.Config`, or its `model_dump()`) on
     `system` and connect it. Sections cross to the actors as `model_dump()` plain data and each
@@ -79,7 +96,8 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
             uid = c * n_exp + i
             row.append(system.spawn(Explorer, name=explorer_name(c, i),
                                     args=(env_name, env_params, n_envs, uavs_per_env, seed, uid),
-                                    restart=restart, labels={"role": "explorer", "cluster": str(c)}))
+                                    restart=restart, labels={"role": "explorer", "cluster": str(c)},
+                                    **placement(system, cfg, c)))
         explorers.append(row)
     spec = rt.get(explorers[0][0].spec.remote(), timeout=timeout)
 
@@ -88,7 +106,8 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
         learners.append([
             system.spawn(Learner, name=learner_name(c, i),
                          args=(spec["obs_dim"], spec["n_actions"], wire["dqn"]),
-                         restart=restart, labels={"role": "learner", "cluster": str(c)})
+                         restart=restart, labels={"role": "learner", "cluster": str(c)},
+                         **placement(system, cfg, c))
             for i in range(top.learner_procs)])
     # The cluster heads and the server hold the run's state (replay, θ). They rebuild it from the
     # run dir in their constructors (experience log; per-round commit), so they are restarted in
@@ -100,9 +119,11 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
     heads = [system.spawn(ClusterHead, name=f"cluster-head-c{c}",
                           args=(c, wire, spec, run_dir, explorers[c], learners[c]),
                           restart=restart if durable_heads else no_restart,
-                          labels={"role": "cluster_head", "cluster": str(c)})
+                          labels={"role": "cluster_head", "cluster": str(c)},
+                          **placement(system, cfg, c))
              for c in range(n_clusters)]
     server = system.spawn(GlobalServer, name="global-server", args=(wire, spec, heads, run_dir),
                           restart=restart if durable_heads else no_restart,
-                          labels={"role": "global_server", "cluster": ""})
+                          labels={"role": "global_server", "cluster": ""},
+                          **placement(system, cfg, None))
     return Topology(server, heads, explorers, learners, spec)

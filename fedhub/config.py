@@ -285,8 +285,12 @@ class EnergyConfig(Section):
 class RuntimeConfig(Section):
     """How the actors run."""
 
-    mode: Literal["process", "local"] = "process"
-    """process: one OS process per actor; local: all in this process"""
+    mode: Literal["process", "local", "ray"] = "process"
+    """process: one OS process per actor; local: all in this process; ray: Ray actors (pip
+    install 'fedhub[ray]')"""
+    ray_address: str | None = None
+    """ray mode: the cluster to join ('auto' or host:port); none: start a local Ray instance and
+    stop it at the end"""
     heartbeat_interval_s: Num = Field(0.5, gt=0.0, le=60.0)
     """actor heartbeat interval, s"""
     liveness: int = Field(6, ge=1, le=1000)
@@ -317,6 +321,19 @@ class RuntimeConfig(Section):
             raise RuleError("curve_keys", f"got {self.curve_keys!r}, needs runtime.transport = "
                             f"'tcp' (is {self.transport!r})")
         return self
+
+
+class PlacementConfig(Section):
+    """Where actors go in ray mode (ignored by the other modes)."""
+
+    strategy: Literal["pack", "spread"] = "pack"
+    """pack: Ray's default (fill a node first); spread: across nodes"""
+    cluster_resources: dict[str, str] = Field(default_factory=dict)
+    """cluster index -> a Ray custom resource name: every actor of that cluster needs it, so the
+    cluster lives on the node(s) that offer it (e.g. {'1': 'node_b'} with `ray start
+    --resources`)"""
+    server_resource: str | None = None
+    """a Ray custom resource the global server needs (none: anywhere)"""
 
 
 class LoggingConfig(Section):
@@ -356,6 +373,20 @@ class Config(Section):
     """actor runtime"""
     logging: LoggingConfig = Field(default_factory=LoggingConfig)
     """experiment tracking"""
+    placement: PlacementConfig = Field(default_factory=PlacementConfig)
+    """actor placement on a Ray cluster"""
+
+    @model_validator(mode="after")
+    def _placement_names_clusters(self) -> Config:
+        """`placement.cluster_resources` maps cluster indices 0..`topology.clusters`-1 to
+        non-empty Ray resource names."""
+        n = self.topology.clusters
+        for key, res in self.placement.cluster_resources.items():
+            if not key.isdigit() or int(key) >= n or not res:
+                raise RuleError(f"placement.cluster_resources.{key}",
+                                f"got {key!r}: {res!r}, need a cluster index 0..{n - 1} mapped to "
+                                "a Ray custom resource name")
+        return self
 
     @model_validator(mode="after")
     def _k_learners_fit(self) -> Config:

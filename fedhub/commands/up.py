@@ -33,7 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override a config field, e.g. --set protocol.K=32 (repeatable)")
     parser.add_argument("--rounds", type=int, help="override run.rounds")
     parser.add_argument("--seed", type=int, help="override run.seed")
-    parser.add_argument("--mode", choices=("process", "local"), help="override runtime.mode")
+    parser.add_argument("--mode", choices=("process", "local", "ray"), help="override runtime.mode")
+    parser.add_argument("--ray-address", metavar="auto|HOST:PORT",
+                        help="ray mode: join this Ray cluster (default: start a local one)")
     parser.add_argument("--no-tui", action="store_true",
                         help="print one progress line per round instead of the live monitor")
     parser.add_argument("--run-dir", help="run directory (default: <run.runs_root>/<run.name>)")
@@ -146,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
         overrides.append(f"runtime.mode={args.mode}")
     if args.tensorboard:
         overrides.append("logging.tensorboard=true")
+    if args.ray_address is not None:
+        overrides.append(f"runtime.ray_address={args.ray_address}")
     if args.resume:
         if args.config or args.run_dir:
             return _fail("--resume RUN_DIR takes no CONFIG or --run-dir (the run dir has its config)")
@@ -168,6 +172,14 @@ def run(args: argparse.Namespace) -> int:
             chaos.parse_spec(args.chaos)
     except (tracking.TrackingError, chaos.ChaosError) as exc:
         return _fail(str(exc))
+
+    if cfg.runtime.mode == "ray":
+        from fedhub.runtime import ray_backend
+
+        try:
+            ray_backend.require_ray()
+        except ray_backend.RayMissing as exc:
+            return _fail(str(exc))
 
     from fedhub import run as run_mod
 
