@@ -21,12 +21,20 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+)
 
 __all__ = [
     "TERMS",
@@ -63,19 +71,35 @@ class EnergyProfileError(ValueError):
 # ---------------------------------------------------------------------------- profiles
 
 
-@dataclass(frozen=True)
-class ComputeProfile:
-    """An embedded computer that trains: power while busy and sustained FLOP/s."""
+def _not_bool(value):
+    if isinstance(value, bool):  # pydantic reads True as 1.0; a profile value never is a bool
+        raise ValueError("expected a number")
+    return value
+
+
+Number = Annotated[float, BeforeValidator(_not_bool), Field(allow_inf_nan=False)]
+"""A finite float; PyYAML leaves 1e-9 (no dot, no sign) a string, which pydantic parses."""
+Positive = Annotated[Number, Field(gt=0)]
+NonNegative = Annotated[Number, Field(ge=0)]
+
+
+class _Profile(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str
-    power_w: float
-    """Electrical power while training, W."""
-    peak_flops_per_s: float
-    """Peak FP32 throughput, FLOP/s."""
-    utilization: float
-    """Fraction of the peak a small-MLP training step sustains, in (0, 1]."""
     description: str = ""
     source: str = ""
+
+
+class ComputeProfile(_Profile):
+    """An embedded computer that trains: power while busy and sustained FLOP/s."""
+
+    power_w: Positive
+    """Electrical power while training, W."""
+    peak_flops_per_s: Positive
+    """Peak FP32 throughput, FLOP/s."""
+    utilization: Annotated[Number, Field(gt=0, le=1)]
+    """Fraction of the peak a small-MLP training step sustains, in (0, 1]."""
 
     @property
     def effective_flops_per_s(self) -> float:
@@ -87,20 +111,16 @@ class ComputeProfile:
         return np.asarray(flops, dtype=np.float64) / self.effective_flops_per_s * self.power_w
 
 
-@dataclass(frozen=True)
-class FirstOrderRadio:
+class FirstOrderRadio(_Profile):
     """LEACH's first-order radio: electronics per bit plus a d² / d⁴ amplifier term."""
 
-    name: str
-    e_elec_j_per_bit: float
+    model: Literal["first_order"] = "first_order"
+    e_elec_j_per_bit: Positive
     """Electronics energy per bit, at the transmitter and at the receiver, J/bit."""
-    eps_fs_j_per_bit_m2: float
+    eps_fs_j_per_bit_m2: Positive
     """Free-space amplifier energy, J/bit/m² (used for d < d0)."""
-    eps_mp_j_per_bit_m4: float
+    eps_mp_j_per_bit_m4: Positive
     """Multipath amplifier energy, J/bit/m⁴ (used for d >= d0)."""
-    description: str = ""
-    source: str = ""
-    model: str = "first_order"
 
     @property
     def d0_m(self) -> float:
@@ -119,32 +139,28 @@ class FirstOrderRadio:
         return np.full(d.shape, bits * self.e_elec_j_per_bit)
 
 
-@dataclass(frozen=True)
-class ShannonRadio:
+class ShannonRadio(_Profile):
     """Rate-based radio: energy = power × airtime, airtime = bits / (W log2(1 + SNR(d)))."""
 
-    name: str
-    tx_power_w: float
+    model: Literal["shannon"] = "shannon"
+    tx_power_w: Positive
     """Radiated power, W (sets the SNR)."""
-    tx_circuit_w: float
+    tx_circuit_w: NonNegative
     """Electronics power while transmitting, W (added to tx_power_w for the energy)."""
-    rx_power_w: float
+    rx_power_w: Positive
     """Power drawn while receiving, W."""
-    bandwidth_hz: float
+    bandwidth_hz: Positive
     """Channel bandwidth W, Hz."""
-    ref_distance_m: float
+    ref_distance_m: Positive
     """Path-loss reference distance d_ref, m; shorter links are clamped to it."""
-    path_loss_ref_db: float
+    path_loss_ref_db: Number
     """Path loss at d_ref, dB."""
-    path_loss_exponent: float
+    path_loss_exponent: Positive
     """Log-distance exponent α: PL(d) = PL(d_ref) + 10 α log10(d / d_ref)."""
-    noise_psd_dbm_per_hz: float
+    noise_psd_dbm_per_hz: Number
     """Noise power spectral density N0, dBm/Hz."""
-    noise_figure_db: float
+    noise_figure_db: NonNegative
     """Receiver noise figure, dB."""
-    description: str = ""
-    source: str = ""
-    model: str = "shannon"
 
     def snr_db(self, distance_m) -> np.ndarray:
         """SNR(d) = P_tx − PL(d) − (N0 + 10 log10 W + NF), dB."""
@@ -169,110 +185,110 @@ class ShannonRadio:
         return self.rx_power_w * bits / self.rate_bps(distance_m)
 
 
-RadioProfile = FirstOrderRadio | ShannonRadio
+RadioProfile = Annotated[FirstOrderRadio | ShannonRadio, Field(discriminator="model")]
 _RADIO_MODELS = {"first_order": FirstOrderRadio, "shannon": ShannonRadio}
+_KIND = {"compute": TypeAdapter(ComputeProfile), "radio": TypeAdapter(RadioProfile)}
 
 
-@dataclass(frozen=True)
-class Profiles:
+class Profiles(BaseModel):
     """The compute and radio profile a run uses."""
 
+    model_config = ConfigDict(frozen=True)
+
     compute: ComputeProfile
-    radio: FirstOrderRadio | ShannonRadio
+    radio: RadioProfile
 
 
-def _packaged(kind: str) -> dict:
+class _Catalogue(BaseModel):
+    """A packaged profile file: the default's name and the profiles by name."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    default: str
+    profiles: dict[str, Any]
+
+
+class _ProfileFile(BaseModel):
+    """A user's profile file: each section a packaged profile's name or an inline profile."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    compute: str | dict[str, Any] = "default"
+    radio: str | dict[str, Any] = "default"
+
+
+def _explain(exc: ValidationError, where: str, cls: type[BaseModel]) -> EnergyProfileError:
+    """One EnergyProfileError from pydantic's errors: where (file and section), the field, the bad
+    value and what is allowed."""
+    errs = exc.errors(include_url=False)
+    tag = errs[0]["loc"][0] if errs[0]["loc"] else None
+    if tag in _RADIO_MODELS:  # a discriminated union puts the radio model first in the path
+        cls = _RADIO_MODELS[tag]
+        errs = [{**e, "loc": e["loc"][1:]} for e in errs]
+    allowed = sorted(set(cls.model_fields) - {"name"})
+    unknown = sorted(str(e["loc"][-1]) for e in errs if e["type"] == "extra_forbidden")
+    if unknown:
+        return EnergyProfileError(f"{where}: unknown keys {unknown}; allowed: {allowed}")
+    missing = [str(e["loc"][-1]) for e in errs if e["type"] == "missing"]
+    if missing:
+        return EnergyProfileError(f"{where}: missing keys {missing}")
+    err = errs[0]
+    value, kind, ctx = err.get("input"), err["type"], err.get("ctx") or {}
+    if cls is _ProfileFile:  # a section that is neither a name nor a mapping
+        return EnergyProfileError(f"{where}:{err['loc'][0]}: expected a packaged profile name "
+                                  f"or a mapping of fields, got {value!r}")
+    at = ".".join([where, *map(str, err["loc"])])
+    if kind in ("model_type", "model_attributes_type", "dict_type"):
+        return EnergyProfileError(f"{at}: expected a mapping of fields, got {type(value).__name__}")
+    if kind in ("union_tag_invalid", "union_tag_not_found"):
+        model = value.get("model") if isinstance(value, dict) else None
+        return EnergyProfileError(
+            f"{at}.model: {model!r} is not a radio model; allowed: {sorted(_RADIO_MODELS)}"
+        )
+    bound = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<="}
+    if kind in bound:
+        limit = next(iter(ctx.values()))
+        return EnergyProfileError(f"{at}: must be {bound[kind]} {limit:g}, got {value!r}")
+    if kind == "finite_number":
+        return EnergyProfileError(f"{at}: must be finite, got {value!r}")
+    if kind in ("float_parsing", "float_type", "value_error"):
+        return EnergyProfileError(f"{at}: expected a number, got {value!r}")
+    return EnergyProfileError(f"{at}: got {value!r}: {err['msg']}")
+
+
+def _validate(cls: type[BaseModel], data, where: str, adapter: TypeAdapter | None = None):
+    try:
+        return (adapter or TypeAdapter(cls)).validate_python(data)
+    except ValidationError as exc:
+        raise _explain(exc, where, cls) from None
+
+
+def _packaged(kind: str) -> _Catalogue:
     text = (
         resources.files("fedhub").joinpath("profiles", f"{kind}.yaml").read_text(encoding="utf-8")
     )
-    doc = yaml.safe_load(text) or {}
-    if set(doc) - {"default", "profiles"}:
-        raise EnergyProfileError(
-            f"packaged {kind}.yaml: unexpected top-level keys {sorted(set(doc) - {'default', 'profiles'})}"
-        )
-    return doc
+    return _validate(_Catalogue, yaml.safe_load(text) or {}, f"packaged {kind}.yaml")
 
 
 def available_profiles() -> dict[str, tuple[str, ...]]:
     """Names of the packaged profiles: {"compute": (...), "radio": (...)}."""
-    return {kind: tuple(_packaged(kind)["profiles"]) for kind in ("compute", "radio")}
+    return {kind: tuple(_packaged(kind).profiles) for kind in ("compute", "radio")}
 
 
-def _number(where: str, key: str, value) -> float:
-    if isinstance(value, bool):
-        raise EnergyProfileError(f"{where}.{key}: expected a number, got {value!r}")
-    try:
-        # PyYAML reads 1e-9 (no dot, no sign) as a string; accept what float() reads.
-        x = float(value)
-    except (TypeError, ValueError):
-        raise EnergyProfileError(f"{where}.{key}: expected a number, got {value!r}") from None
-    if not math.isfinite(x):
-        raise EnergyProfileError(f"{where}.{key}: must be finite, got {value!r}")
-    return x
-
-
-_SIGNED = {"noise_psd_dbm_per_hz", "path_loss_ref_db"}  # dB quantities of any sign
-_NON_NEGATIVE = {"noise_figure_db", "tx_circuit_w"}
-
-
-def _build(cls, name: str, spec: dict, where: str):
-    if not isinstance(spec, dict):
-        raise EnergyProfileError(
-            f"{where}: expected a mapping of fields, got {type(spec).__name__}"
-        )
-    allowed = {f.name for f in fields(cls)} - {"name"}
-    unknown = sorted(set(spec) - allowed)
-    if unknown:
-        raise EnergyProfileError(f"{where}: unknown keys {unknown}; allowed: {sorted(allowed)}")
-    required = [
-        f.name for f in fields(cls) if f.name not in ("name", "description", "source", "model")
-    ]
-    missing = [k for k in required if k not in spec]
-    if missing:
-        raise EnergyProfileError(f"{where}: missing keys {missing}")
-    kwargs = {"name": name}
-    for key, value in spec.items():
-        if key in ("description", "source", "model"):
-            kwargs[key] = str(value)
-        else:
-            x = kwargs[key] = _number(where, key, value)
-            if key in _NON_NEGATIVE and x < 0:
-                raise EnergyProfileError(f"{where}.{key}: must be >= 0, got {value!r}")
-            if key not in _SIGNED and key not in _NON_NEGATIVE and x <= 0:
-                raise EnergyProfileError(f"{where}.{key}: must be > 0, got {value!r}")
-    if cls is ComputeProfile and kwargs["utilization"] > 1:
-        raise EnergyProfileError(
-            f"{where}.utilization: a fraction in (0, 1], got {kwargs['utilization']!r}"
-        )
-    return cls(**kwargs)
-
-
-def _compute_from(name: str, spec: dict, where: str) -> ComputeProfile:
-    return _build(ComputeProfile, name, spec, where)
-
-
-def _radio_from(name: str, spec: dict, where: str) -> FirstOrderRadio | ShannonRadio:
-    if not isinstance(spec, dict):
-        raise EnergyProfileError(
-            f"{where}: expected a mapping of fields, got {type(spec).__name__}"
-        )
-    model = spec.get("model")
-    if model not in _RADIO_MODELS:
-        raise EnergyProfileError(
-            f"{where}.model: {model!r} is not a radio model; allowed: {sorted(_RADIO_MODELS)}"
-        )
-    return _build(_RADIO_MODELS[model], name, spec, where)
+def _profile(kind: str, name: str, spec, where: str):
+    """A compute (kind="compute") or radio profile named `name` from the mapping `spec`."""
+    data = {**spec, "name": name} if isinstance(spec, dict) else spec
+    cls = ComputeProfile if kind == "compute" else FirstOrderRadio
+    return _validate(cls, data, where, _KIND[kind])
 
 
 def _lookup(kind: str, name: str):
     doc = _packaged(kind)
-    catalogue = doc.get("profiles") or {}
     if name == "default":
-        name = doc["default"]
-    if name not in catalogue:
+        name = doc.default
+    if name not in doc.profiles:
         return None
-    make = _compute_from if kind == "compute" else _radio_from
-    return make(name, catalogue[name], f"{kind}.yaml:profiles.{name}")
+    return _profile(kind, name, doc.profiles[name], f"{kind}.yaml:profiles.{name}")
 
 
 def load_profiles(name_or_path: str | os.PathLike = "default") -> Profiles:
@@ -316,23 +332,21 @@ def _load_file(path: Path) -> Profiles:
     doc = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     if not isinstance(doc, dict):
         raise EnergyProfileError(f"{path}: expected a mapping with 'compute' and/or 'radio'")
-    unknown = sorted(set(doc) - {"compute", "radio"})
-    if unknown:
-        raise EnergyProfileError(f"{path}: unknown keys {unknown}; allowed: ['compute', 'radio']")
+    sections = _validate(_ProfileFile, doc, str(path))
     out = {}
-    for kind, make in (("compute", _compute_from), ("radio", _radio_from)):
-        spec = doc.get(kind, "default")
+    for kind in ("compute", "radio"):
+        spec = getattr(sections, kind)
         if isinstance(spec, str):
             prof = _lookup(kind, spec)
             if prof is None:
                 raise EnergyProfileError(
-                    f"{path}:{kind}: unknown {kind} profile {spec!r}; known: {list(available_profiles()[kind])}"
+                    f"{path}:{kind}: unknown {kind} profile {spec!r}; "
+                    f"known: {list(available_profiles()[kind])}"
                 )
         else:
-            name = spec.get("name", f"{path.stem}.{kind}") if isinstance(spec, dict) else ""
-            if isinstance(spec, dict):
-                spec = {k: v for k, v in spec.items() if k != "name"}
-            prof = make(str(name), spec, f"{path}:{kind}")
+            name = str(spec.get("name", f"{path.stem}.{kind}"))
+            spec = {k: v for k, v in spec.items() if k != "name"}
+            prof = _profile(kind, name, spec, f"{path}:{kind}")
         out[kind] = prof
     return Profiles(**out)
 

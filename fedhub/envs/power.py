@@ -17,42 +17,44 @@ per step; it is bookkeeping for the energy ledger and never enters the reward.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
-from dataclasses import dataclass, fields
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 GRAVITY = 9.81  # m/s^2
 DEFAULT_PROFILE_PATH = os.path.join(os.path.dirname(os.path.dirname(__file__)), "profiles", "flight.yaml")
 
 
-@dataclass(frozen=True)
-class FlightProfile:
-    """Airframe and rotor parameters of the rotary-wing power model (defaults: Zeng et al. 2019, Table I)."""
+class FlightProfile(BaseModel):
+    """Airframe and rotor parameters of the rotary-wing power model (defaults: Zeng et al. 2019, Table I).
 
-    weight_n: float = 20.0
+    Every parameter is a finite number > 0; unknown keys are rejected."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    weight_n: float = Field(20.0, gt=0, allow_inf_nan=False)
     """W: aircraft weight, N."""
-    air_density: float = 1.225
+    air_density: float = Field(1.225, gt=0, allow_inf_nan=False)
     """rho: air density, kg/m^3."""
-    rotor_radius_m: float = 0.4
+    rotor_radius_m: float = Field(0.4, gt=0, allow_inf_nan=False)
     """R: rotor radius, m."""
-    rotor_disc_area_m2: float = 0.503
+    rotor_disc_area_m2: float = Field(0.503, gt=0, allow_inf_nan=False)
     """A: rotor disc area, m^2."""
-    blade_angular_velocity: float = 300.0
+    blade_angular_velocity: float = Field(300.0, gt=0, allow_inf_nan=False)
     """Omega: blade angular velocity, rad/s."""
-    tip_speed_mps: float = 120.0
+    tip_speed_mps: float = Field(120.0, gt=0, allow_inf_nan=False)
     """U_tip: rotor blade tip speed, m/s."""
-    rotor_solidity: float = 0.05
+    rotor_solidity: float = Field(0.05, gt=0, allow_inf_nan=False)
     """s: rotor solidity (blade area / disc area), dimensionless."""
-    fuselage_drag_ratio: float = 0.6
+    fuselage_drag_ratio: float = Field(0.6, gt=0, allow_inf_nan=False)
     """d0: fuselage drag ratio, dimensionless."""
-    induced_correction: float = 0.1
+    induced_correction: float = Field(0.1, gt=0, allow_inf_nan=False)
     """k: incremental correction factor to induced power, dimensionless."""
-    profile_drag_coefficient: float = 0.012
+    profile_drag_coefficient: float = Field(0.012, gt=0, allow_inf_nan=False)
     """delta: profile drag coefficient, dimensionless."""
-    battery_j: float = 150_000.0
+    battery_j: float = Field(150_000.0, gt=0, allow_inf_nan=False)
     """Usable battery energy at the start of an episode, J (~41.7 Wh)."""
 
     @property
@@ -77,17 +79,6 @@ class FlightProfile:
         """v0: mean rotor induced velocity in hover, m/s."""
         return math.sqrt(self.weight_n / (2.0 * self.air_density * self.rotor_disc_area_m2))
 
-    @classmethod
-    def from_dict(cls, d: dict) -> FlightProfile:
-        allowed = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(allowed))
-        if unknown:
-            raise ValueError(f"unknown flight-profile key(s) {unknown}; allowed: {allowed}")
-        return cls(**{k: float(v) for k, v in d.items()})
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
 
 def load_profile(path: str | None = None, name: str = "default") -> FlightProfile:
     """Load a FlightProfile from a YAML file of named profiles (default: fedhub/profiles/flight.yaml).
@@ -102,7 +93,16 @@ def load_profile(path: str | None = None, name: str = "default") -> FlightProfil
     profiles = doc.get("profiles", doc)
     if name not in profiles:
         raise ValueError(f"flight profile {name!r} not in {path}; available: {sorted(profiles)}")
-    return FlightProfile.from_dict(profiles[name] or {})
+    try:
+        return FlightProfile.model_validate(profiles[name] or {})
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        at = ".".join(map(str, (name, *err["loc"])))
+        if err["type"] == "extra_forbidden":
+            why = f"unknown key; allowed: {', '.join(FlightProfile.model_fields)}"
+        else:
+            why = f"got {err.get('input')!r}, {err['msg'].lower()}"
+        raise ValueError(f"{path}: flight profile {at}: {why}") from None
 
 
 def level_flight_power(speed_mps, profile: FlightProfile = FlightProfile()) -> np.ndarray:
