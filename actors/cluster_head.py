@@ -27,7 +27,14 @@ import numpy as np
 
 from fedhub import rundir
 from fedhub.actors.learner import UPDATE_COLUMNS
-from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates, RoundPlan
+from fedhub.actors.messages import (
+    ClusterRound,
+    Collected,
+    Diagnosis,
+    LocalUpdates,
+    RoundPlan,
+    UpdateRequest,
+)
 from fedhub.config import Config, section_of
 from fedhub.runtime import emit, gather
 from fedhub.scheduler import shares
@@ -176,7 +183,8 @@ class ClusterHead:
             for h, lo, hi in zip(self.learners[:len(bounds) - 1], bounds[:-1], bounds[1:], strict=True):
                 data = {c: s.data[c][lo:hi] for c in UPDATE_COLUMNS}
                 w = s.weights[lo:hi]
-                calls.append(lambda h=h, data=data, w=w: h.update.remote(theta, target, data, w))
+                req = UpdateRequest(theta, target, data, w).to_wire()
+                calls.append(lambda h=h, req=req: h.update.remote(req))
             replies = [LocalUpdates.from_wire(r) for r in self._gather(calls, "learner", t)]
             stacked = {k: np.concatenate([r.params[k] for r in replies]) for k in theta}
             td_abs = np.concatenate([r.td_abs for r in replies])

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from fedhub.actors.messages import LocalUpdates
+from fedhub.actors.messages import LocalUpdates, UpdateRequest
 from fedhub.rl.dqn_config import DQNConfig
 
 #: The columns an update needs; the cluster head sends only these.
-UPDATE_COLUMNS = ("obs", "action", "reward", "next_obs", "done")
+UPDATE_COLUMNS = UpdateRequest.COLUMNS
 
 
 class Learner:
@@ -35,10 +35,11 @@ class Learner:
         self.learner = dqn_mod.BatchedLearner(int(obs_dim), int(n_actions), self.cfg)
         self.calls = 0
 
-    def update(self, theta: dict, target: dict, data: dict, weights: np.ndarray) -> dict:
-        """k local updates from θ (data columns [k, b, ...]) as a `LocalUpdates` message: stacked
-        params, |δ| [k, b], loss [k]."""
-        res = self.learner.update(theta, target, data, weights)
+    def update(self, request: dict) -> dict:
+        """k local updates from an `UpdateRequest` (wire form; data columns [k, b, ...]) as a
+        `LocalUpdates` message: stacked params, |δ| [k, b], loss [k]."""
+        req = UpdateRequest.from_wire(request)
+        res = self.learner.update(req.theta, req.target, req.data, req.weights)
         self.calls += 1
         return LocalUpdates(res.params, res.td_abs, res.loss).to_wire()
 

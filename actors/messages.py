@@ -1,9 +1,10 @@
-"""The replies the actors exchange, as small versioned dataclasses.
+"""The requests and replies the actors exchange, as small versioned dataclasses.
 
 The runtime's codec carries plain data (dicts, lists, numpy arrays), so each message crosses a
 process boundary as `msg.to_wire()` (a flat dict with a version `v`) and is rebuilt with
 `Cls.from_wire(d)`, which rejects another version or missing fields with a clear error.
-Requests whose arguments are more than θ and scalars are messages too (`RoundPlan`).
+Requests whose arguments are more than θ and scalars are messages too (`RoundPlan`,
+`UpdateRequest`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 
 
 class MessageError(ValueError):
-    """A reply of the wrong kind or version."""
+    """A message of the wrong kind or version, or missing a field."""
 
 
 class _Message:
@@ -89,6 +90,28 @@ class Collected(_Message):
     """surplus rows kept for the next call"""
     env_steps: int = 0
     """env steps this explorer has taken so far"""
+
+
+@dataclass
+class UpdateRequest(_Message):
+    """ClusterHead → Learner: k minibatches to update from θ_t (one per logical learner)."""
+
+    COLUMNS: ClassVar[tuple[str, ...]] = ("obs", "action", "reward", "next_obs", "done")
+    """The transition columns an update needs; the cluster head sends only these."""
+
+    theta: dict[str, np.ndarray]
+    """θ_t, the cluster model every local update starts from"""
+    target: dict[str, np.ndarray]
+    """the target network's parameters"""
+    data: dict[str, np.ndarray]
+    """the k minibatches, COLUMNS each [k, b, ...]"""
+    weights: np.ndarray
+    """importance-sampling weights, [k, b]"""
+
+    def __post_init__(self):
+        missing = [c for c in self.COLUMNS if c not in self.data]
+        if missing:
+            raise MessageError(f"UpdateRequest data lacks columns {missing}")
 
 
 @dataclass

@@ -12,6 +12,7 @@ import pytest
 from fedhub import config, experience, metrics, run
 from fedhub.actors.explorer import Explorer
 from fedhub.actors.learner import Learner
+from fedhub.actors.messages import UpdateRequest
 from fedhub.rl import dqn
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,7 +104,7 @@ def test_learner_serves_several_logical_learners_like_the_loop_reference():
             "action": rng.integers(0, 11, (3, 8)), "reward": rng.normal(size=(3, 8)).astype(np.float32),
             "next_obs": rng.normal(size=(3, 8, 12)).astype(np.float32), "done": rng.random((3, 8)) < 0.2}
     w = np.ones((3, 8), np.float32)
-    res = learner.update(theta, theta, data, w)
+    res = learner.update(UpdateRequest(theta, theta, data, w).to_wire())
     ref = dqn.loop_update(theta, theta, data, w, learner.cfg)
     assert res["params"]["l0.weight"].shape == (3, *theta["l0.weight"].shape)
     for k in theta:
@@ -193,6 +194,23 @@ def test_messages_are_versioned_and_checked():
         LocalUpdates.from_wire({k: v for k, v in wire.items() if k != "td_abs"})
     with pytest.raises(MessageError, match="expected a LocalUpdates"):
         LocalUpdates.from_wire({**wire, "msg": "Collected"})
+
+
+def test_update_request_round_trips_and_names_missing_columns():
+    from fedhub.actors.messages import MessageError
+
+    # Prepare
+    theta = {"l0.bias": np.zeros(3, np.float32)}
+    data = {c: np.zeros((2, 4)) for c in UpdateRequest.COLUMNS}
+    wire = UpdateRequest(theta, theta, data, np.ones((2, 4), np.float32)).to_wire()
+    # Execute
+    back = UpdateRequest.from_wire(wire)
+    # Assert
+    assert back.weights.shape == (2, 4) and set(back.data) == set(UpdateRequest.COLUMNS)
+    with pytest.raises(MessageError, match=r"lacks columns \['done'\]"):
+        UpdateRequest.from_wire({**wire, "data": {c: data[c] for c in UpdateRequest.COLUMNS[:-1]}})
+    with pytest.raises(MessageError, match="expected a UpdateRequest"):
+        Learner.update(None, {**wire, "msg": "RoundPlan"})
 
 
 class ShortExplorer(Explorer):
