@@ -27,7 +27,6 @@ import warnings
 from typing import NamedTuple
 
 import numpy as np
-from scipy import stats
 
 __all__ = [
     "MIN_POOLED_TRANSITIONS",
@@ -206,6 +205,9 @@ def spearman(x, y) -> Spearman:
         raise ValueError("spearman inputs must be finite")
     if np.ptp(x) == 0 or np.ptp(y) == 0:
         return Spearman(float("nan"), float("nan"))
+    # scipy costs ~1-2 s to import; only the report and the sweep need it, never an actor.
+    from scipy import stats
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", stats.ConstantInputWarning)
         res = stats.spearmanr(x, y)

@@ -26,8 +26,8 @@ CHECKPOINTS_KEPT = 2
 
 #: Modules the forkserver imports once; every actor (and every restart) starts with them loaded
 #: (the role modules themselves are added from the classes, see `preload_modules`).
-#: scipy (via fedhub.metrics) and torch each cost ~1-2 s to import in a fresh process.
-PRELOAD = ("numpy", "torch", "scipy.stats", "fedhub.envs", "fedhub.energy", "fedhub.metrics",
+#: torch costs ~1-2 s to import in a fresh process (scipy too, but no actor needs it).
+PRELOAD = ("numpy", "torch", "fedhub.envs", "fedhub.energy", "fedhub.metrics",
            "fedhub.scheduler", "fedhub.rl.dqn", "fedhub.rl.replay", "fedhub.rl.fedavg",
            "fedhub.rl.policy")
 

@@ -159,3 +159,19 @@ def test_stage_series_latches_refinement():
     assert metrics.detect_stage([], threshold=0.5) == "discovery"
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         metrics.stage_series([1.5])
+
+
+def test_actors_and_metrics_do_not_import_scipy():
+    # Prepare: a fresh interpreter, as an actor (or the forkserver preloading for actors) is
+    import subprocess
+    import sys
+
+    code = ("import sys, importlib\n"
+            "from fedhub import run\n"
+            "for m in run.preload_modules(): importlib.import_module(m)\n"
+            "print('scipy' in sys.modules)")
+    # Execute
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # Assert: scipy is imported where it is used (Spearman in the report), not by every actor
+    assert out.stdout.strip() == "False"
+    assert metrics.spearman([1, 2, 3], [1, 3, 2]).rho == pytest.approx(0.5)
