@@ -207,13 +207,13 @@ def test_checkpoints_latest_and_pruning(tmp_path):
 
 
 def test_only_rundir_names_the_run_files():
-    # One module owns the format: no other code spells these file names.
+    # One package owns the format: no other code spells these file names.
     names = ("metrics.jsonl", "diagnostics.jsonl", "summary.json", "latest.json", "driver.json")
     pattern = re.compile("[\"'](" + "|".join(re.escape(n) for n in names) + ")[\"']")
     offenders = []
     for top in ("fedhub", "actors", "ops"):
         for p in (ROOT / top).rglob("*.py"):
-            if p.name != "rundir.py" and pattern.search(p.read_text()):
+            if "rundir" not in p.relative_to(ROOT).parts and pattern.search(p.read_text()):
                 offenders.append(str(p.relative_to(ROOT)))
     assert offenders == []
 

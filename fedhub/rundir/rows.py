@@ -1,34 +1,18 @@
-"""The run directory as code: its file names, row and event types, one writer, one reader.
+"""Run-dir names, row and event types, and the one writer and reader of its files.
 
-Every file of `runs/<name>/` is named here, and every reader and writer of the rows goes
-through this module (the driver `fedhub.run`, the monitor, `fedhub plot`, `fedhub ps`, the
-sweep), so the format lives in one place. Layout (rounds in files are 0-based; everything
-shown to people counts from 1):
-
-    config.yaml                resolved config
-    metrics.jsonl              per round one `ClusterRow` per cluster, then one `GlobalRow`
-    diagnostics.jsonl          `DiagnosticsRow`: KER/KTC per cluster at diagnostic rounds
-    events.jsonl, actors.json  the runtime's events and actor table (plus our event kinds)
-    checkpoints/round-<t>/     global.npz, global.json, cluster-<c>.npz, driver.json
-    checkpoints/latest.json    {round, dir} of the newest complete checkpoint, written last
-    replay/c<c>/round-<t>.npz  the cluster heads' durable experience log
-    summary.json               `Summary`, at the end, on a graceful stop and on failure
-
-JSON-lines files are append-only, one flushed line per row, `null` for anything not measured
-(JSON has no NaN). Readers tolerate a torn last line (a writer mid-line or a crash). Every other
-file is written atomically (a temporary name, then `os.replace`): a reader never sees half.
+The file names of `runs/<name>/`, the `metrics.jsonl` / `diagnostics.jsonl` row types, the event
+type, the summary, JSON-lines writing and tailing, atomic writes, and the actor table as `ps` and
+the monitor read it. Checkpoint folders are `fedhub.rundir.checkpoints`; the lock is
+`fedhub.rundir.lock`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import json
 import math
 import os
-import shutil
-import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -291,13 +275,15 @@ def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
-def atomic_write_bytes(path: PathLike, data: bytes, fsync: bool = False) -> None:
-    """Write `data` under a temporary name in the same folder, then rename over `path`."""
+@contextlib.contextmanager
+def _atomic_file(path: PathLike, fsync: bool) -> Iterator[Any]:
+    """A binary file under a temporary name in `path`'s folder, renamed over `path` when the
+    block ends without an error (and removed if it raises)."""
     path = Path(path)
     tmp = _tmp_name(path)
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            yield f
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
@@ -306,6 +292,12 @@ def atomic_write_bytes(path: PathLike, data: bytes, fsync: bool = False) -> None
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+
+
+def atomic_write_bytes(path: PathLike, data: bytes, fsync: bool = False) -> None:
+    """Write `data` under a temporary name in the same folder, then rename over `path`."""
+    with _atomic_file(path, fsync) as f:
+        f.write(data)
 
 
 def atomic_write_text(path: PathLike, text: str, fsync: bool = False) -> None:
@@ -321,19 +313,8 @@ def savez_atomic(path: PathLike, arrays: dict[str, Any], compressed: bool = True
     """An .npz (no pickle) written under a temporary name, then renamed: readers never see half."""
     import numpy as np
 
-    path = Path(path)
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            (np.savez_compressed if compressed else np.savez)(f, **arrays)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
+    with _atomic_file(path, fsync) as f:
+        (np.savez_compressed if compressed else np.savez)(f, **arrays)
 
 
 def truncate_rows(path: PathLike, before_round: int) -> None:
@@ -541,232 +522,3 @@ def read_actors(run_dir: PathLike, pid_alive: Callable[[int], bool] = pid_alive
         raise RunDirError(f"cannot read {path}: not a list of objects")
     sup = supervisor_pid_of(read_jsonl(run_dir / EVENTS))
     return rows, sup, (None if sup is None else pid_alive(sup))
-
-
-# ---- checkpoints ----------------------------------------------------------------------------
-
-
-def checkpoints_dir(run_dir: PathLike) -> Path:
-    return Path(run_dir) / CHECKPOINTS
-
-
-def checkpoint_dir(run_dir: PathLike, t: int) -> Path:
-    return checkpoints_dir(run_dir) / f"round-{int(t):06d}"
-
-
-def checkpoint_round(d: PathLike) -> int:
-    """The (0-based) round a checkpoint folder `round-<t>` holds."""
-    return int(Path(d).name[len("round-"):])
-
-
-def replay_dir(run_dir: PathLike, cluster: int) -> Path:
-    """Cluster c's experience log and snapshots (`replay/c<c>/`)."""
-    return Path(run_dir) / REPLAY / f"c{int(cluster)}"
-
-
-def state_dir(run_dir: PathLike) -> Path:
-    return Path(run_dir) / STATE
-
-
-# ---- manifests: what "complete" means for a folder of files ----------------------------------
-
-
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def write_manifest(d: PathLike, names: Iterable[str]) -> None:
-    """Record the size and sha256 of each named file of `d` in `d/manifest.json`, written last
-    (atomically, fsynced): a folder whose files match its manifest is complete."""
-    d = Path(d)
-    files = {n: {"bytes": (d / n).stat().st_size, "sha256": _sha256(d / n)} for n in names}
-    atomic_write_json(d / MANIFEST, {"files": files}, fsync=True)
-
-
-def check_manifest(d: PathLike) -> list[str]:
-    """What is wrong with folder `d` against its manifest (empty: complete)."""
-    d = Path(d)
-    man = read_json(d / MANIFEST)
-    if not isinstance(man, dict) or not isinstance(man.get("files"), dict):
-        return [f"{MANIFEST} missing or unreadable (the folder was not completed)"]
-    problems = []
-    for name, rec in man["files"].items():
-        p = d / name
-        if not p.is_file():
-            problems.append(f"{name}: missing")
-        elif p.stat().st_size != rec.get("bytes"):
-            problems.append(f"{name}: {p.stat().st_size} bytes, the manifest says {rec.get('bytes')}")
-        elif _sha256(p) != rec.get("sha256"):
-            problems.append(f"{name}: checksum differs from the manifest (damaged)")
-    return problems
-
-
-# ---- the global model's files ---------------------------------------------------------------
-
-
-def write_global(d: PathLike, theta: dict, target: dict, state: dict) -> None:
-    """θ and the target (`global.npz`, `theta/<name>`, `target/<name>`), the server's state
-    (`global.json`) and their manifest, each atomic and fsynced."""
-    d = Path(d)
-    d.mkdir(parents=True, exist_ok=True)
-    savez_atomic(d / GLOBAL_NPZ, {**{f"theta/{k}": v for k, v in theta.items()},
-                                  **{f"target/{k}": v for k, v in target.items()}},
-                 compressed=False, fsync=True)
-    atomic_write_json(d / GLOBAL_STATE, state, fsync=True)
-    write_manifest(d, (GLOBAL_NPZ, GLOBAL_STATE))
-
-
-def read_theta(path: PathLike) -> dict:
-    """θ from a `global.npz` (its `theta/` arrays), or a plain .npz of Params."""
-    import numpy as np
-
-    with np.load(path, allow_pickle=False) as z:
-        theta = {k[len("theta/"):]: z[k] for k in z.files if k.startswith("theta/")}
-        return theta or {k: z[k] for k in z.files}
-
-
-def global_round(d: PathLike) -> int | None:
-    """The last completed round a complete `write_global` folder holds (None: incomplete)."""
-    if check_manifest(d):
-        return None
-    state = read_json(Path(d) / GLOBAL_STATE)
-    try:
-        return int(state["completed"])
-    except (TypeError, KeyError, ValueError):
-        return None
-
-
-def newest_global(run_dir: PathLike) -> Path | None:
-    """Where a (re)started global server continues from: the complete folder, of the per-round
-    commit `state/` and the checkpoints, that holds the latest round (None: nothing to restore)."""
-    best: tuple[int, Path] | None = None
-    for d in [state_dir(run_dir), *list_checkpoints(run_dir)]:
-        r = global_round(d) if d.is_dir() else None
-        if r is not None and (best is None or r > best[0]):
-            best = (r, d)
-    return None if best is None else best[1]
-
-
-def damaged_globals(run_dir: PathLike) -> list[str]:
-    """Problems of every global-model folder of a run that is not complete (for error messages)."""
-    out = []
-    for d in [state_dir(run_dir), *list_checkpoints(run_dir)]:
-        if d.is_dir():
-            out += [f"{d}: {p}" for p in check_manifest(d)]
-    return out
-
-
-def read_global(d: PathLike, check: bool = True) -> tuple[dict, dict, dict]:
-    """(θ, target, server state) written by `write_global`; `RunDirError` names a damaged file."""
-    import numpy as np
-
-    d = Path(d)
-    if check:
-        problems = check_manifest(d)
-        if problems:
-            raise RunDirError(f"{d}: incomplete or damaged: {'; '.join(problems)}")
-    try:
-        with np.load(d / GLOBAL_NPZ, allow_pickle=False) as z:
-            theta = {k[6:]: z[k] for k in z.files if k.startswith("theta/")}
-            target = {k[7:]: z[k] for k in z.files if k.startswith("target/")}
-        state = json.loads((d / GLOBAL_STATE).read_text())
-    except (OSError, ValueError) as exc:
-        raise RunDirError(f"{d}: cannot read the global model: {exc}") from None
-    return theta, target, state
-
-
-def list_checkpoints(run_dir: PathLike) -> list[Path]:
-    """The checkpoint folders of a run, oldest first."""
-    return sorted(checkpoints_dir(run_dir).glob("round-*"))
-
-
-def latest_checkpoint(run_dir: PathLike) -> Path | None:
-    """The folder of the newest complete checkpoint: the newest whose files match its manifest
-    (`latest.json` only says which was written last), or None."""
-    for d in reversed(list_checkpoints(run_dir)):
-        if d.is_dir() and not check_manifest(d):
-            return d
-    return None
-
-
-def write_driver_state(d: PathLike, t: int, wall_time_s: float) -> None:
-    atomic_write_json(Path(d) / DRIVER, {"round": int(t), "wall_time_s": float(wall_time_s)},
-                      fsync=True)
-
-
-def read_driver_state(d: PathLike) -> dict[str, Any]:
-    rec = read_json(Path(d) / DRIVER)
-    if not isinstance(rec, dict):
-        raise RunDirError(f"checkpoint {d} has no readable {DRIVER}")
-    return rec
-
-
-def mark_latest(run_dir: PathLike, d: PathLike, t: int, keep: int) -> None:
-    """Name `d` the newest complete checkpoint (written last), then drop all but `keep`."""
-    atomic_write_json(checkpoints_dir(run_dir) / LATEST, {"round": int(t), "dir": Path(d).name},
-                      fsync=True)
-    for old in list_checkpoints(run_dir)[:-keep]:
-        shutil.rmtree(old, ignore_errors=True)
-
-
-# ---- one job per run dir ---------------------------------------------------------------------
-# An exclusive flock on RUN_DIR/.lock. The kernel drops a flock when its holder dies, however it
-# dies, so a stale lock of a dead holder is simply taken over; the pid written into the file is
-# only there to name the holder in the error a second job gets. The descriptor is not inherited.
-
-
-class RunDirLocked(RuntimeError):
-    """Another live process holds the run dir."""
-
-    def __init__(self, run_dir: Path, pid: int | None):
-        self.pid = pid
-        who = f"process {pid}" if pid else "another process"
-        super().__init__(f"run dir {str(run_dir)!r} is in use by {who} "
-                         f"(one job per run dir; stop it first, or watch it with `fedhub monitor`)")
-
-
-def holder(run_dir: str | os.PathLike) -> int | None:
-    """The pid recorded by the lock's holder (it may have died since), or None."""
-    try:
-        return int(json.loads((Path(run_dir) / LOCK).read_text())["pid"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-
-
-class RunDirLock:
-    """`with RunDirLock(run_dir):` holds the run dir for this process; raises `RunDirLocked`."""
-
-    def __init__(self, run_dir: str | os.PathLike):
-        self.run_dir = Path(run_dir)
-        self._fd: int | None = None
-
-    def acquire(self) -> RunDirLock:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.run_dir / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise RunDirLocked(self.run_dir, holder(self.run_dir)) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, json.dumps({"pid": os.getpid(), "since": time.time()}).encode())
-        self._fd = fd
-        return self
-
-    def release(self) -> None:
-        if self._fd is not None:
-            fd, self._fd = self._fd, None
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            os.close(fd)
-
-    def __enter__(self) -> RunDirLock:
-        return self.acquire()
-
-    def __exit__(self, *exc) -> None:
-        self.release()

@@ -1,0 +1,183 @@
+"""The run directory as code: its file names, row and event types, one writer, one reader.
+
+Every file of `runs/<name>/` is named here, and every reader and writer of the rows goes
+through this package (the driver `fedhub.run`, the monitor, `fedhub plot`, `fedhub ps`, the
+sweep), so the format lives in one place. Layout (rounds in files are 0-based; everything
+shown to people counts from 1):
+
+    config.yaml                resolved config
+    metrics.jsonl              per round one `ClusterRow` per cluster, then one `GlobalRow`
+    diagnostics.jsonl          `DiagnosticsRow`: KER/KTC per cluster at diagnostic rounds
+    events.jsonl, actors.json  the runtime's events and actor table (plus our event kinds)
+    checkpoints/round-<t>/     global.npz, global.json, cluster-<c>.npz, driver.json
+    checkpoints/latest.json    {round, dir} of the newest complete checkpoint, written last
+    replay/c<c>/round-<t>.npz  the cluster heads' durable experience log
+    summary.json               `Summary`, at the end, on a graceful stop and on failure
+
+JSON-lines files are append-only, one flushed line per row, `null` for anything not measured
+(JSON has no NaN). Readers tolerate a torn last line (a writer mid-line or a crash). Every other
+file is written atomically (a temporary name, then `os.replace`): a reader never sees half.
+
+The package's modules: `rows` (names, row and event types, writing and reading the files,
+atomic writes, the actor table), `checkpoints` (checkpoint folders, manifests, the global
+model's files, the driver's state), `lock` (one job per run dir). Import every name from
+`fedhub.rundir`.
+"""
+
+from __future__ import annotations
+
+from fedhub.rundir.checkpoints import (
+    check_manifest,
+    checkpoint_dir,
+    checkpoint_round,
+    checkpoints_dir,
+    damaged_globals,
+    global_round,
+    latest_checkpoint,
+    list_checkpoints,
+    mark_latest,
+    newest_global,
+    read_driver_state,
+    read_global,
+    read_theta,
+    replay_dir,
+    state_dir,
+    write_driver_state,
+    write_global,
+    write_manifest,
+)
+from fedhub.rundir.lock import (
+    RunDirLock,
+    RunDirLocked,
+    holder,
+)
+from fedhub.rundir.rows import (
+    ACTORS,
+    CHECKPOINTS,
+    CONFIG,
+    DIAGNOSTICS,
+    DRIVER,
+    ENERGY_TERMS,
+    EVENTS,
+    GLOBAL_NPZ,
+    GLOBAL_STATE,
+    LATEST,
+    LEARNING_TERMS,
+    LIVE_STATES,
+    LOCK,
+    MANIFEST,
+    METRICS,
+    REPLAY,
+    STALE,
+    STATE,
+    SUMMARY,
+    ClusterRow,
+    DiagnosticsRow,
+    Energy,
+    Event,
+    GlobalRow,
+    JsonFile,
+    JsonlTailer,
+    JsonlWriter,
+    PathLike,
+    RunDirError,
+    Summary,
+    actor_role,
+    actor_state,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    dumps,
+    energy,
+    finite,
+    int_or,
+    last_row,
+    metrics_rows,
+    num,
+    pid_alive,
+    read_actors,
+    read_json,
+    read_jsonl,
+    read_summary,
+    savez_atomic,
+    summarise,
+    summary_from_metrics,
+    supervisor_pid_of,
+    truncate_rows,
+)
+
+__all__ = [
+    "ACTORS",
+    "CHECKPOINTS",
+    "CONFIG",
+    "ClusterRow",
+    "DIAGNOSTICS",
+    "DRIVER",
+    "DiagnosticsRow",
+    "ENERGY_TERMS",
+    "EVENTS",
+    "Energy",
+    "Event",
+    "GLOBAL_NPZ",
+    "GLOBAL_STATE",
+    "GlobalRow",
+    "JsonFile",
+    "JsonlTailer",
+    "JsonlWriter",
+    "LATEST",
+    "LEARNING_TERMS",
+    "LIVE_STATES",
+    "LOCK",
+    "MANIFEST",
+    "METRICS",
+    "PathLike",
+    "REPLAY",
+    "RunDirError",
+    "RunDirLock",
+    "RunDirLocked",
+    "STALE",
+    "STATE",
+    "SUMMARY",
+    "Summary",
+    "actor_role",
+    "actor_state",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "atomic_write_text",
+    "check_manifest",
+    "checkpoint_dir",
+    "checkpoint_round",
+    "checkpoints_dir",
+    "damaged_globals",
+    "dumps",
+    "energy",
+    "finite",
+    "global_round",
+    "holder",
+    "int_or",
+    "last_row",
+    "latest_checkpoint",
+    "list_checkpoints",
+    "mark_latest",
+    "metrics_rows",
+    "newest_global",
+    "num",
+    "pid_alive",
+    "read_actors",
+    "read_driver_state",
+    "read_global",
+    "read_json",
+    "read_jsonl",
+    "read_summary",
+    "read_theta",
+    "replay_dir",
+    "savez_atomic",
+    "state_dir",
+    "summarise",
+    "summary_from_metrics",
+    "supervisor_pid_of",
+    "truncate_rows",
+    "write_driver_state",
+    "write_global",
+    "write_manifest",
+]
