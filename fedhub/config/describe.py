@@ -1,0 +1,189 @@
+"""What the schema says about itself: its fields, what each allows, its cross-field rules and its
+JSON Schema (for docs/config.md, `fedhub init`, `fedhub schema`), and a `ConfigError` naming the
+key path, the bad value and what is allowed, built from pydantic's errors."""
+
+from __future__ import annotations
+
+import typing
+from collections.abc import Iterator
+from typing import Any, Literal
+
+import annotated_types as at
+from pydantic import (
+    BaseModel,
+    ValidationError,
+)
+from pydantic.fields import FieldInfo
+
+from fedhub.config.schema import DQN_DERIVED, Config, ConfigError, RuleError
+from fedhub.rl.dqn_config import DQNConfig
+
+# ---------------------------------------------------------------------------------------------
+# Introspection: fields, what they allow, the rules (docs, errors, `fedhub init`)
+# ---------------------------------------------------------------------------------------------
+
+
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+def _file_fields(cls: type[BaseModel]) -> Iterator[tuple[str, FieldInfo]]:
+    for name, info in cls.model_fields.items():
+        if cls is DQNConfig and name in DQN_DERIVED:
+            continue
+        yield name, info
+
+
+def iter_fields(cls: type[BaseModel] = Config, prefix: str = ""):
+    """Yield (path, annotation, default, FieldInfo) of every leaf a config file may set, in order."""
+    for name, info in _file_fields(cls):
+        path = f"{prefix}{name}"
+        if _is_model(info.annotation):
+            yield from iter_fields(info.annotation, path + ".")
+            continue
+        yield path, info.annotation, info.get_default(call_default_factory=True), info
+
+
+def _field_at(parts: list[str]) -> FieldInfo | None:
+    cls: Any = Config
+    info = None
+    for part in parts:
+        if not _is_model(cls) or part not in cls.model_fields:
+            return None
+        info = cls.model_fields[part]
+        cls = info.annotation
+    return info
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        names = [_type_name(t) for t in typing.get_args(tp) if t is not type(None)]
+        return " or ".join(names) + " or null"
+    return {int: "integer", float: "number", str: "string", bool: "boolean", list: "list",
+            dict: "mapping"}.get(tp, "mapping" if origin is dict else getattr(tp, "__name__", str(tp)))
+
+
+def _range_text(info: FieldInfo) -> str:
+    lo = hi = ""
+    for m in info.metadata:
+        if isinstance(m, at.Ge):
+            lo = f"{m.ge} ≤ "
+        elif isinstance(m, at.Gt):
+            lo = f"{m.gt} < "
+        elif isinstance(m, at.Le):
+            hi = f" ≤ {m.le}"
+        elif isinstance(m, at.Lt):
+            hi = f" < {m.lt}"
+    return f"{lo}x{hi}" if (lo or hi) else ""
+
+
+def allowed_text(info: FieldInfo) -> str:
+    """Human text for what a field allows (used in errors, docs and `fedhub init`)."""
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    if "allowed" in extra:
+        return str(extra["allowed"])
+    tp = info.annotation
+    if typing.get_origin(tp) is Literal:
+        return "one of " + ", ".join(repr(c) for c in typing.get_args(tp))
+    if tp is bool:
+        return "true or false"
+    return f"{_type_name(tp)} {_range_text(info)}".strip()
+
+
+def cross_field_rules() -> list[tuple[str, str]]:
+    """(model name, rule text) of every cross-field rule: the model validators' docstrings."""
+    out = []
+    for cls in (Config, *[f.annotation for f in Config.model_fields.values()]):
+        for dec in cls.__pydantic_decorators__.model_validators.values():
+            doc = " ".join((dec.func.__doc__ or "").split())
+            if doc:
+                out.append((cls.__name__, doc))
+    return out
+
+
+def json_schema() -> dict:
+    """The JSON Schema of a config file (what `fedhub schema` prints; YAML editors read it)."""
+    schema = Config.model_json_schema(mode="validation")
+    dqn = schema.get("$defs", {}).get("DQNConfig", {})
+    for name in DQN_DERIVED:
+        dqn.get("properties", {}).pop(name, None)
+    schema["title"] = "fedhub run config"
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    return schema
+
+
+# ---------------------------------------------------------------------------------------------
+# Building a Config from plain data; errors with path, value and what is allowed
+# ---------------------------------------------------------------------------------------------
+
+
+def _clean(msg: str) -> str:
+    for prefix in ("Value error, ", "Assertion failed, "):
+        if msg.startswith(prefix):
+            msg = msg[len(prefix):]
+    return msg
+
+
+def _lookup(data: Any, parts: list[str]) -> Any:
+    for part in parts:
+        if not isinstance(data, dict) or part not in data:
+            return None
+        data = data[part]
+    return data
+
+
+def _config_error(exc: ValidationError, data: Any) -> ConfigError:
+    err = exc.errors(include_url=False)[0]
+    loc = [str(x) for x in err["loc"]]
+    rule = (err.get("ctx") or {}).get("error")
+    if isinstance(rule, RuleError):
+        return ConfigError(".".join([*loc, rule.path]) if rule.path else ".".join(loc), rule.message)
+    names = []  # the field path: stop at list indices and pydantic's union/function tags
+    for part in loc:
+        if part.isdigit() or "[" in part or part in ("function-after", "function-before"):
+            break
+        names.append(part)
+    path = ".".join(names)
+    if err["type"] == "extra_forbidden":
+        parent = _field_at(names[:-1])
+        cls = parent.annotation if parent is not None else Config
+        allowed = ", ".join(n for n, _ in _file_fields(cls))
+        where = ".".join(names[:-1]) or "config"
+        return ConfigError(path, f"unknown key in {where}; allowed keys: {allowed}")
+    value = _lookup(data, names)
+    info = _field_at(names)
+    if info is not None and _is_model(info.annotation):
+        allowed = ", ".join(n for n, _ in _file_fields(info.annotation))
+        return ConfigError(path, f"got {value!r}, expected a mapping with keys {allowed}")
+    allowed = allowed_text(info) if info is not None else _clean(err["msg"])
+    extra = info.json_schema_extra if info is not None else None
+    if err["type"] in ("greater_than", "greater_than_equal", "less_than", "less_than_equal") and \
+            not (isinstance(extra, dict) and "allowed" in extra):
+        return ConfigError(path, f"got {value!r}, out of range: allowed {_range_text(info)}"
+                           if info is not None else f"got {value!r}: {_clean(err['msg'])}")
+    if err["type"] == "finite_number":
+        return ConfigError(path, f"got {value!r}, expected a finite number")
+    if err["type"] == "literal_error":
+        return ConfigError(path, f"got {value!r}, allowed: {allowed}")
+    return ConfigError(path, f"got {value!r}, expected {allowed}")
+
+
+def from_dict(data: Any, *, check_env: bool = True) -> Config:
+    """Build and validate a Config from plain data (a parsed YAML mapping)."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("", f"a config must be a mapping at the top level, got "
+                          f"{type(data).__name__}")
+    try:
+        return Config.model_validate(data, context={"check_env": check_env})
+    except ValidationError as exc:
+        raise _config_error(exc, data) from None
+
+
+def to_dict(cfg: BaseModel) -> dict:
+    """The config (or a section) as plain data: what crosses a process boundary."""
+    return cfg.model_dump(mode="json")
+
+
