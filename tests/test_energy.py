@@ -1,4 +1,4 @@
-"""Energy model and ledger (fedhub/energy.py): hand-computed terms, profiles, ledger sums."""
+"""Energy model and ledger (fedhub/energy/): hand-computed terms, profiles, ledger sums."""
 
 from __future__ import annotations
 

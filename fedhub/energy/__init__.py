@@ -1,0 +1,73 @@
+"""Energy of EC-HFRL's learning participation (paper eq. (1)) and the per-UAV energy ledger.
+
+Energy is bookkeeping only: nothing here feeds back into rewards, sampling or aggregation.
+For a UAV i in round t the ledger holds four terms, in joules:
+
+- ``fly``   E_fly from the environment's rotary-wing model (`info["energy_fly"]`, summed per round);
+- ``train`` E_train = FLOPs / effective FLOP/s × power, FLOPs ≈ 6 · params · samples · local_steps
+  (forward 2 + backward 4 FLOPs per parameter and sample, Kaplan et al. 2020);
+- ``comm``  E_comm: an active learner uploads its model to the cluster head and receives the
+  broadcast model (`comm_energy`);
+- ``agg``   E_agg at the cluster head: receiving the K uploads, averaging them (2·K·params FLOPs)
+  and broadcasting the result once, at the farthest learner's distance (`agg_energy`).
+
+Radio models (`radio.yaml`): LEACH's first-order model (Heinzelman et al. 2002) or a rate-based
+model E = P · bits / R(d) with the Shannon rate R(d) = W log2(1 + SNR(d)) over log-distance path
+loss. Compute profiles (`compute.yaml`) give power and effective FLOP/s. docs/energy.md lists
+every parameter with unit, default and source.
+
+The package's modules: `profiles` (compute and radio profiles, loading them), `terms` (the
+energy of training, communication and aggregation), `ledger` (`EnergyLedger`,
+`LearningEnergy`). Import every name from `fedhub.energy`.
+"""
+
+from __future__ import annotations
+
+from fedhub.energy.ledger import (
+    EnergyLedger,
+    LearningEnergy,
+)
+from fedhub.energy.profiles import (
+    ComputeProfile,
+    EnergyProfileError,
+    FirstOrderRadio,
+    Profiles,
+    ShannonRadio,
+    available_profiles,
+    load_profiles,
+)
+from fedhub.energy.terms import (
+    TERMS,
+    TRAIN_FLOPS_PER_PARAM_SAMPLE,
+    agg_energy,
+    agg_flops,
+    comm_energy,
+    model_bytes,
+    rx_energy,
+    train_energy,
+    train_flops,
+    tx_energy,
+)
+
+__all__ = [
+    "TERMS",
+    "TRAIN_FLOPS_PER_PARAM_SAMPLE",
+    "ComputeProfile",
+    "EnergyLedger",
+    "LearningEnergy",
+    "EnergyProfileError",
+    "FirstOrderRadio",
+    "Profiles",
+    "ShannonRadio",
+    "agg_energy",
+    "agg_flops",
+    "available_profiles",
+    "comm_energy",
+    "load_profiles",
+    "model_bytes",
+    "rx_energy",
+    "train_energy",
+    "train_flops",
+    "tx_energy",
+]
+
