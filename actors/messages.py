@@ -15,6 +15,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from fedhub.rundir import DiagnosticsRow
+
 
 class MessageError(ValueError):
     """A message of the wrong kind or version, or missing a field."""
@@ -151,23 +153,13 @@ class ClusterRound(_Message):
 
 
 @dataclass
-class Diagnosis(_Message):
-    """ClusterHead → GlobalServer: KER/KTC of one cluster at a diagnostic checkpoint."""
-
-    cluster: int
-    round: int
-    stage: str
-    ker: float | None
-    ktc: float | None
-    subset_size: int
-    key_fraction: float
+class Diagnosis(DiagnosticsRow, _Message):
+    """ClusterHead → GlobalServer: KER/KTC of one cluster at a diagnostic checkpoint; its fields
+    are the `diagnostics.jsonl` row's (`fedhub.rundir.DiagnosticsRow`), declared once there."""
 
     def row(self) -> dict[str, Any]:
         """The diagnostics.jsonl row."""
-        d = self.to_wire()
-        d.pop("v")
-        d.pop("msg")
-        return d
+        return self.to_row()
 
 
 @dataclass
