@@ -1,7 +1,7 @@
 """GlobalServer: the global model θ, round plans, FedAvg over clusters, evaluation, diagnostics.
 
-One round (ARCHITECTURE.md §3): plan every cluster (scheduler), broadcast θ_t to the cluster
-heads (they run in parallel), θ_{t+1} = FedAvg of the cluster models, target sync every
+One round (docs/internals.md, "One training round"): plan every cluster (scheduler),
+broadcast θ_t to the cluster heads (they run in parallel), θ_{t+1} = FedAvg of the cluster models, target sync every
 `target_sync` rounds, greedy evaluation on fresh seeds every E rounds, KER/KTC every D rounds.
 It returns the round's metrics rows; the driver (`fedhub.run`) writes them to the run dir.
 

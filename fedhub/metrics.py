@@ -1,6 +1,7 @@
 """The paper's replay and learning diagnostics: UCR, the high-TD subset T_p, KER, KTC, success.
 
-Definitions follow the paper (eq. (5), §V-B) as operationalised in ARCHITECTURE §4:
+Definitions follow the paper (eq. (5), §V-B) as fedhub makes them measurable (docs/internals.md,
+"The metrics fedhub defines"):
 
 - UCR = |∪_k M_k| / (K b): distinct buffer indices over the K minibatches of one round.
 - T_p: at a diagnostic checkpoint, pool R fresh minibatch draws (R·b ≥ 4096, `n_pool_draws`)

@@ -1,6 +1,7 @@
 """Round plans for EC-HFRL: explorers, the fixed experience budget B, K active learners, LEACH CH.
 
-Every round t and cluster c get one `ClusterPlan` (paper §II-C, §IV-A; ARCHITECTURE §3):
+Every round t and cluster c get one `ClusterPlan` (paper §II-C, §IV-A; docs/internals.md,
+"One training round"):
 
 - `explorers`: the `n_explorers` UAVs that fly this round, drawn uniformly without replacement
   from the cluster's alive members;
