@@ -1,8 +1,8 @@
 """GlobalServer: the global model θ, round plans, FedAvg over clusters, evaluation, diagnostics.
 
 One round (docs/internals.md, "One training round"): plan every cluster (scheduler),
-broadcast θ_t to the cluster heads (they run in parallel), θ_{t+1} = FedAvg of the cluster models, target sync every
-`target_sync` rounds, greedy evaluation on fresh seeds every E rounds, KER/KTC every D rounds.
+broadcast θ_t to the cluster heads (they run in parallel), θ_{t+1} = FedAvg of the cluster
+models, target sync every `target_sync` rounds, greedy evaluation on fresh seeds every E rounds, KER/KTC every D rounds.
 It returns the round's metrics rows; the driver (`fedhub.run`) writes them to the run dir.
 
 Recovery (docs/reliability.md): at the end of every round the server commits its whole state
