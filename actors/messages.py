@@ -1,9 +1,10 @@
-"""The replies the actors exchange, as small versioned dataclasses.
+"""The requests and replies the actors exchange, as small versioned dataclasses.
 
 The runtime's codec carries plain data (dicts, lists, numpy arrays), so each message crosses a
 process boundary as `msg.to_wire()` (a flat dict with a version `v`) and is rebuilt with
 `Cls.from_wire(d)`, which rejects another version or missing fields with a clear error.
-Requests whose arguments are more than θ and scalars are messages too (`RoundPlan`).
+Requests whose arguments are more than θ and scalars are messages too (`RoundPlan`,
+`UpdateRequest`).
 """
 
 from __future__ import annotations
@@ -14,9 +15,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from fedhub.rundir import DiagnosticsRow
+
 
 class MessageError(ValueError):
-    """A reply of the wrong kind or version."""
+    """A message of the wrong kind or version, or missing a field."""
 
 
 class _Message:
@@ -92,6 +95,28 @@ class Collected(_Message):
 
 
 @dataclass
+class UpdateRequest(_Message):
+    """ClusterHead → Learner: k minibatches to update from θ_t (one per logical learner)."""
+
+    COLUMNS: ClassVar[tuple[str, ...]] = ("obs", "action", "reward", "next_obs", "done")
+    """The transition columns an update needs; the cluster head sends only these."""
+
+    theta: dict[str, np.ndarray]
+    """θ_t, the cluster model every local update starts from"""
+    target: dict[str, np.ndarray]
+    """the target network's parameters"""
+    data: dict[str, np.ndarray]
+    """the k minibatches, COLUMNS each [k, b, ...]"""
+    weights: np.ndarray
+    """importance-sampling weights, [k, b]"""
+
+    def __post_init__(self):
+        missing = [c for c in self.COLUMNS if c not in self.data]
+        if missing:
+            raise MessageError(f"UpdateRequest data lacks columns {missing}")
+
+
+@dataclass
 class LocalUpdates(_Message):
     """Learner → ClusterHead: k local updates from θ_t."""
 
@@ -128,23 +153,13 @@ class ClusterRound(_Message):
 
 
 @dataclass
-class Diagnosis(_Message):
-    """ClusterHead → GlobalServer: KER/KTC of one cluster at a diagnostic checkpoint."""
-
-    cluster: int
-    round: int
-    stage: str
-    ker: float | None
-    ktc: float | None
-    subset_size: int
-    key_fraction: float
+class Diagnosis(DiagnosticsRow, _Message):
+    """ClusterHead → GlobalServer: KER/KTC of one cluster at a diagnostic checkpoint; its fields
+    are the `diagnostics.jsonl` row's (`fedhub.rundir.DiagnosticsRow`), declared once there."""
 
     def row(self) -> dict[str, Any]:
         """The diagnostics.jsonl row."""
-        d = self.to_wire()
-        d.pop("v")
-        d.pop("msg")
-        return d
+        return self.to_row()
 
 
 @dataclass

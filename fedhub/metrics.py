@@ -1,6 +1,7 @@
 """The paper's replay and learning diagnostics: UCR, the high-TD subset T_p, KER, KTC, success.
 
-Definitions follow the paper (eq. (5), §V-B) as operationalised in ARCHITECTURE §4:
+Definitions follow the paper (eq. (5), §V-B) as fedhub makes them measurable (docs/internals.md,
+"The metrics fedhub defines"):
 
 - UCR = |∪_k M_k| / (K b): distinct buffer indices over the K minibatches of one round.
 - T_p: at a diagnostic checkpoint, pool R fresh minibatch draws (R·b ≥ 4096, `n_pool_draws`)
@@ -27,7 +28,6 @@ import warnings
 from typing import NamedTuple
 
 import numpy as np
-from scipy import stats
 
 __all__ = [
     "MIN_POOLED_TRANSITIONS",
@@ -206,6 +206,9 @@ def spearman(x, y) -> Spearman:
         raise ValueError("spearman inputs must be finite")
     if np.ptp(x) == 0 or np.ptp(y) == 0:
         return Spearman(float("nan"), float("nan"))
+    # scipy costs ~1-2 s to import; only the report and the sweep need it, never an actor.
+    from scipy import stats
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", stats.ConstantInputWarning)
         res = stats.spearmanr(x, y)
