@@ -140,13 +140,24 @@ class ClusterHead:
         """One EC-HFRL round of this cluster (plan: a `RoundPlan` message); returns a
         `ClusterRound` message. Asked again for a round it committed (the global server died
         and re-drives it), it answers the same."""
+        msg = RoundPlan.from_wire(plan)
+        if self._last is not None and self._last[0] == msg.round:
+            return self._last[1]
+        try:
+            return self._round(msg, theta, target, eps, beta)
+        except BaseException:
+            # A round that failed (a learner that could not be reached) is run again from the
+            # log: its logged transitions become pending again, nothing is counted twice.
+            if self.store.durable:
+                self.store.rewind(self.store.last_round)
+            raise
+
+    def _round(self, msg, theta: dict, target: dict, eps: float, beta: float) -> dict:
         from fedhub import metrics
         from fedhub.rl import fedavg
 
-        msg = RoundPlan.from_wire(plan)
         plan, t = msg.cluster_plan(), msg.round
-        if self._last is not None and self._last[0] == t:
-            return self._last[1]
+        self.ledger.clear_round(t, self.cluster)
         self.retries = []
         events: list[dict] = []
         if t <= self.store.last_round:  # committed before this incarnation: re-run it

@@ -118,16 +118,29 @@ class GlobalServer:
 
     def run_round(self, t: int) -> dict:
         """Round t for every cluster; returns a `RoundResult` message with the metrics rows
-        (formats: docs/internals.md, "Run directory"), events and diagnostics."""
-        from fedhub.rl import fedavg
+        (formats: docs/internals.md, "Run directory"), events and diagnostics.
 
-        t0 = time.perf_counter()
+        Asked again for the round it committed last, it answers the same. A round that fails
+        (a cluster head that could not be reached) leaves the server as it was before the round,
+        so the driver can ask for it again."""
         t = int(t)
-        if t == self.completed and self.last_result is not None:
-            return self.last_result  # a re-drive of the round committed last (a lost reply)
+        last = self.last_result
+        if last is not None and t == self.completed and last["global_row"]["round"] == t:
+            return last  # a re-drive of the round committed last (a lost reply)
         if t != self.completed + 1:
             raise ValueError(f"round {t} asked, but the server's last completed round is "
                              f"{self.completed}: rounds run in order")
+        before = (self.theta, self.target, rundir.finite(self.state_dict()))
+        try:
+            return self._round(t)
+        except BaseException:
+            self._load(*before)  # θ arrays are replaced, never written in place
+            raise
+
+    def _round(self, t: int) -> dict:
+        from fedhub.rl import fedavg
+
+        t0 = time.perf_counter()
         cfg, p = self.cfg, self.cfg.protocol
         baseline = self.baseline()
         residual = None
@@ -224,7 +237,14 @@ class GlobalServer:
 
     def restore(self, directory: str) -> int:
         """Load what `save` wrote; returns the last completed round."""
-        self.theta, self.target, state = rundir.read_global(directory)
+        self._load(*rundir.read_global(directory))
+        return self.completed
+
+    def _load(self, theta: dict, target: dict, state: dict) -> None:
+        import copy
+
+        state = copy.deepcopy(state)
+        self.theta, self.target = theta, target
         self.completed = int(state["completed"])
         self.evals = [(int(r), float(s)) for r, s in state["evals"]]
         self.random_baseline = state["random_baseline"]
@@ -235,7 +255,6 @@ class GlobalServer:
         sched["cluster_heads"] = np.asarray(sched["cluster_heads"], dtype=np.int64)
         self.scheduler.load_state_dict(sched)
         self.last_result = state.get("last_result")
-        return self.completed
 
     def status(self) -> dict:
         """The last completed round, and where the state came from (None: a fresh start)."""

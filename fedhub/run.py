@@ -352,11 +352,23 @@ def _drive_round(rt, system, gs, t: int, stop: StopSignal, timeout: float, attem
         try:
             return _wait_round(rt, fut, stop, timeout * 4, log)
         except rt.ActorDiedError as exc:
+            # The server died: its restart continues from its last commit.
             if "gave up" in exc.reason or attempt == attempts:
                 raise
             log(f"{exc.actor} died during round {t + 1}: asking again once it is back")
             system.emit("round_redriven", round=t, actor=exc.actor, reason=exc.reason)
             rt.retry(lambda: gs.status.remote(), timeout=timeout, attempts=attempts)
+        except rt.RemoteError as exc:
+            # The server is alive but an actor below it (a cluster head, or a cluster head's
+            # learner or explorer) died more often than the re-sends allowed; every level rolled
+            # the round back. Ask again, unless that actor gave up.
+            died = exc.type_name == "ActorDiedError" or (
+                exc.type_name == "RemoteError" and "ActorDiedError" in exc.message)
+            if not died or "gave up" in exc.message or attempt == attempts:
+                raise
+            log(f"round {t + 1}: {exc.message}; asking again")
+            system.emit("round_redriven", round=t, actor=exc.actor, reason=exc.message)
+            time.sleep(min(2.0, 0.1 * 2 ** attempt))  # back off while that actor restarts
     raise AssertionError("unreachable")
 
 

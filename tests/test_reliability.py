@@ -255,3 +255,30 @@ def test_giving_up_ends_the_run_cleanly_naming_the_actor(tmp_path):
     assert [x["name"] for x in gave] == ["cluster-head-c1"] and "intensity" in gave[0]["reason"]
     assert any(x["kind"] == "run_failed" for x in _events(tmp_path))
     assert rundir.global_round(rundir.state_dir(tmp_path)) == 0
+
+
+@pytest.mark.parametrize("victim", ["cluster-head-c0", "learner-c1-0"])
+def test_a_round_that_fails_below_the_server_is_rolled_back_and_driven_again(tmp_path, victim):
+    # Prepare: no re-sends, so the death fails the call chain up to the server (a cluster head:
+    # the server's call; a learner, frozen so that the cluster head's update call is certainly
+    # pending when the supervisor kills it: the cluster head's call, after it logged its
+    # transitions)
+    cfg = config.load(SMOKE, FAST + ["runtime.retry_attempts=0"])
+
+    def on_dispatch(t, system, topo):
+        if t == 2:
+            if victim.startswith("learner"):
+                os.kill(system.pid(victim), signal.SIGSTOP)
+            else:
+                system.kill(victim)
+
+    # Execute
+    summary = run.train(cfg, tmp_path, on_dispatch=on_dispatch)
+    # Assert: the driver asked for round 2 again; the run is whole and nothing counted twice
+    assert summary["rounds"] == cfg.run.rounds
+    ev = _events(tmp_path)
+    assert any(e["kind"] == "round_redriven" and e["round"] == 2 and victim in e["reason"]
+               for e in ev)
+    if victim.startswith("learner"):  # the cluster head reused what it had logged
+        assert any(e["kind"] == "experience_reused" and e["cluster"] == 1 for e in ev)
+    _assert_sound(tmp_path, cfg.run.rounds)

@@ -275,8 +275,9 @@ class RuntimeConfig(Section):
     """how actor processes start (forkserver preloads torch)"""
     call_timeout_s: Num = Field(120.0, gt=0.0)
     """timeout of one actor call, s"""
-    retry_attempts: int = Field(3, ge=0, le=100)
-    """re-sends of a call whose actor died (after its restart)"""
+    retry_attempts: int = Field(20, ge=0, le=1000)
+    """re-sends of a call whose actor died, each after its restart (as many as a restart budget
+    allows: the re-sends end earlier when the actor's restart policy gives it up)"""
     transport: Literal["ipc", "tcp"] = "ipc"
     """how actors talk: ipc sockets in the run dir, or tcp on runtime.host"""
     host: str = "127.0.0.1"

@@ -58,6 +58,15 @@ class EnergyLedger:
             np.broadcast_to(j, ids.shape),
         )
 
+    def clear_round(self, round: int, cluster: int | None = None) -> None:
+        """Forget every entry of `round` (of one cluster, or all): a round run again (after a
+        failed attempt) books its energy once."""
+        if 0 <= int(round) < self._e.shape[0]:
+            if cluster is None:
+                self._e[int(round)] = 0.0
+            elif int(cluster) < self._e.shape[1]:
+                self._e[int(round), int(cluster)] = 0.0
+
     def _grow(self, r: int, c: int, u: int) -> None:
         cap_r, cap_c, cap_u, _ = self._e.shape
         if r > cap_r or c > cap_c or u > cap_u:
