@@ -9,7 +9,11 @@ Public API only (`fedhub.run.train`, `fedhub.config.load`, the run dir's files t
   round t alone, then B runs round t alone, and so on, so each pair of rounds does the same work
   under the same machine load. Per round the figure is `round_time_s` of the global rows of each
   job's `metrics.jsonl`; the first rounds (warm-up, learn_starts) are skipped;
-  `durability_overhead` = median over rounds of A/B - 1. Target <= 0.03.
+  `durability_overhead` = median over rounds of A/B - 1. Target <= 0.03. `round_time_s` is
+  taken inside the global server and so holds the cluster heads' log appends (with fsync) but
+  not the server's own per-round state commit, written after it; `durability_overhead_wall` is
+  the same ratio of the driver-side wall time from releasing a round to its rows arriving, which
+  holds both.
 - `ch_recovery_s` / `gs_recovery_s`: one job (durable log, the shipped restart policy) whose
   cluster heads and global server are SIGKILLed mid-round (`system.kill` from a timer started
   by `on_dispatch`, a few delays into the round), alternately, several times each. Recovery =
@@ -77,10 +81,14 @@ def worker(run_dir: str, cfg_path: str, overrides: list[str]) -> int:
     cfg = config.load(cfg_path, overrides)
     stop = threading.Event()
 
+    released = [None]  # when the last `go` arrived
+
     def on_round(rep) -> None:
-        print(f"round {rep.round}", flush=True)
+        wall = -1.0 if released[0] is None else time.perf_counter() - released[0]
+        print(f"round {rep.round} {wall:.6f}", flush=True)
         if sys.stdin.readline().strip() != "go":
             stop.set()
+        released[0] = time.perf_counter()
 
     run.train(cfg, run_dir, stop=stop, on_round=on_round)
     print("done", flush=True)
@@ -92,6 +100,7 @@ class _Job:
 
     def __init__(self, run_dir: Path, cfg_path: str, overrides: list[str]):
         self.run_dir = run_dir
+        self.walls: dict[int, float] = {}  # round -> seconds from `go` to the round's rows
         self.proc = subprocess.Popen(
             [sys.executable, __file__, "--worker", str(run_dir), "--config", cfg_path,
              *[a for o in overrides for a in ("--set", o)]],
@@ -105,7 +114,9 @@ class _Job:
                 raise RuntimeError(f"worker {self.run_dir.name} ended early (exit "
                                    f"{self.proc.wait(30)}): see {self.run_dir}/events.jsonl")
             if line.startswith("round "):
-                return int(line.split()[1])
+                _, t, wall = line.split()
+                self.walls[int(t)] = float(wall)
+                return int(t)
         raise TimeoutError(f"worker {self.run_dir.name}: no round within {timeout:.0f}s")
 
     def go(self) -> None:
@@ -149,7 +160,9 @@ def durability(cfg_path: str, rounds: int, base: Path) -> dict:
     ta, tb = a.round_times(), b.round_times()
     pairs = [(ta[t], tb[t]) for t in range(SKIP, rounds) if t in ta and t in tb]
     ratios = [x / y for x, y in pairs]
+    wall = [a.walls[t] / b.walls[t] for t in range(SKIP, rounds) if t in a.walls and t in b.walls]
     return {"overhead": statistics.median(ratios) - 1.0, "pairs": len(pairs),
+            "overhead_wall": statistics.median(wall) - 1.0,
             "durable_round_s": statistics.median(x for x, _ in pairs),
             "no_log_round_s": statistics.median(y for _, y in pairs),
             "ratio_p25": _pct(ratios, 0.25), "ratio_p75": _pct(ratios, 0.75),
@@ -162,8 +175,10 @@ def durability(cfg_path: str, rounds: int, base: Path) -> dict:
 
 
 def recovery_figures(run_dir: Path) -> dict:
-    """Per role, from events.jsonl and metrics.jsonl: deaths, restarts, and for each death the
-    seconds to the actor's restart (`restart_s`) and to the next completed round (`recovery_s`)."""
+    """Per role, from events.jsonl and metrics.jsonl: faults, deaths, restarts, and for each death
+    the seconds from the fault injected into that pid (`detect_s`: ~0 for a kill, the liveness
+    window for a freeze), to the actor's restart (`restart_s`) and to the next completed round
+    (`recovery_s`), the last two counted from the death's detection."""
     events = rundir.read_jsonl(run_dir / rundir.EVENTS)
     ends = sorted(float(r["t"]) for r in rundir.read_jsonl(run_dir / rundir.METRICS)
                   if r.get("kind") == "global")
@@ -176,9 +191,12 @@ def recovery_figures(run_dir: Path) -> dict:
             continue
         role = role_of.get(e.get("name"), "?")
         d = out.setdefault(role, {"deaths": 0, "restarts": 0, "faults": 0, "restart_s": [],
-                                  "recovery_s": []})
+                                  "recovery_s": [], "detect_s": []})
         d["deaths"] += 1
         t0 = float(e["t"])
+        hit = [float(f["t"]) for f in faults if f.get("pid") == e.get("pid") and float(f["t"]) <= t0]
+        if hit:
+            d["detect_s"].append(t0 - hit[-1])
         back = next((x for x in events if x.get("kind") == "actor_restarted"
                      and x.get("name") == e.get("name") and float(x["t"]) >= t0), None)
         if back is not None:
@@ -189,7 +207,8 @@ def recovery_figures(run_dir: Path) -> dict:
             d["recovery_s"].append(nxt - t0)
     for f in faults:
         out.setdefault(f.get("role", "?"), {"deaths": 0, "restarts": 0, "faults": 0,
-                                            "restart_s": [], "recovery_s": []})["faults"] += 1
+                                            "restart_s": [], "recovery_s": [],
+                                            "detect_s": []})["faults"] += 1
     return out
 
 
@@ -197,6 +216,8 @@ def _summarise(per_role: dict) -> dict:
     res = {}
     for role, d in sorted(per_role.items()):
         res[role] = {"faults": d["faults"], "deaths": d["deaths"], "restarts": d["restarts"],
+                     "detect_s_p50": _r(_pct(d["detect_s"], 0.5)),
+                     "detect_s_p95": _r(_pct(d["detect_s"], 0.95)),
                      "restart_s_p50": _r(_pct(d["restart_s"], 0.5)),
                      "restart_s_p95": _r(_pct(d["restart_s"], 0.95)),
                      "recovery_s_p50": _r(_pct(d["recovery_s"], 0.5)),
@@ -275,7 +296,7 @@ def main() -> int:
         return 0 if rep.ok else 1
 
     rounds = 12 if args.quick else 40
-    kills = 2 if args.quick else 8
+    kills = 2 if args.quick else 10
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="fedhub-relbench-") as tmp:
         base = Path(tmp)
@@ -283,7 +304,8 @@ def main() -> int:
         print(f"durable log: {du['durable_round_s'] * 1e3:.1f} ms/round, no log "
               f"{du['no_log_round_s'] * 1e3:.1f} ms/round; overhead {du['overhead']:+.4f} "
               f"(median of {du['pairs']} paired rounds, A/B p25-p75 {du['ratio_p25']:.3f}-"
-              f"{du['ratio_p75']:.3f}); log {du['log_bytes'] / 2**20:.1f} MiB", flush=True)
+              f"{du['ratio_p75']:.3f}); driver-side wall {du['overhead_wall']:+.4f}; log "
+              f"{du['log_bytes'] / 2**20:.1f} MiB", flush=True)
         rc = recovery(args.config, kills, base / "kills")
     by_role = _summarise(rc["per_role"])
     for role, d in by_role.items():
@@ -294,6 +316,7 @@ def main() -> int:
     result = {
         "config": os.path.relpath(args.config, ROOT), "quick": args.quick,
         "durability_overhead": _r(du["overhead"], 4),
+        "durability_overhead_wall": _r(du["overhead_wall"], 4),
         "durable_round_ms": _r(du["durable_round_s"] * 1e3, 1),
         "no_log_round_ms": _r(du["no_log_round_s"] * 1e3, 1), "paired_rounds": du["pairs"],
         "ch_recovery_s": ch.get("recovery_s_p50"), "gs_recovery_s": gs.get("recovery_s_p50"),
@@ -303,7 +326,7 @@ def main() -> int:
             rc["experience_reused"],
         "verify_ok": rc["verify_ok"], "transitions_lost": rc["transitions_lost"],
         "transitions_duplicated": rc["transitions_duplicated"],
-        "wall_s": round(time.time() - t0, 1),
+        "wall_s": round(time.time() - t0, 1), "load_1min": round(os.getloadavg()[0], 2),
     }
     if not args.quick:
         result["ch_recovery_s_p95"] = ch.get("recovery_s_p95")
