@@ -13,7 +13,10 @@ Public API only (`fedhub.run.train`, `fedhub.config.load`, the run dir's files t
   taken inside the global server and so holds the cluster heads' log appends (with fsync) but
   not the server's own per-round state commit, written after it; `durability_overhead_wall` is
   the same ratio of the driver-side wall time from releasing a round to its rows arriving, which
-  holds both.
+  holds both. Because whole rounds swing by +-10 % here, the log's own cost is also timed
+  directly: one round's `collected` and `committed` records re-appended with fsync
+  (`log_append_ms`, also without fsync; `log_append_share_of_round` = their sum / the no-log round time; the
+  cluster heads append in parallel, so this is the serial cost one round gains).
 - `ch_recovery_s` / `gs_recovery_s`: one job (durable log, the shipped restart policy) whose
   cluster heads and global server are SIGKILLed mid-round (`system.kill` from a timer started
   by `on_dispatch`, a few delays into the round), alternately, several times each. Recovery =
@@ -169,6 +172,31 @@ def durability(cfg_path: str, rounds: int, base: Path) -> dict:
             "log_bytes": sum(p.stat().st_size for p in (base / "durable").glob("replay/*/*.log"))}
 
 
+def append_cost(log_path: Path, tmp: Path, n: int = 30) -> dict:
+    """The log's own cost, without the noise of whole rounds: re-append one round's `collected`
+    and `committed` records (taken from the durable job's log) to a fresh log with fsync, n
+    times, and again without fsync (what encoding and writing cost alone); median seconds per
+    record."""
+    from fedhub import explog
+
+    recs = {}
+    for r in explog.read_records(log_path):
+        if r.round >= SKIP and r.kind not in recs:
+            recs[r.kind] = r
+    out = {}
+    for fsync in (True, False):
+        with explog.ExperienceLog(tmp / f"append-bench-{fsync}.log", fsync=fsync) as log:
+            for kind, r in sorted(recs.items()):
+                times = []
+                for i in range(n):
+                    t0 = time.perf_counter()
+                    log.append(kind, r.round + 1000 * (i + 1), r.arrays)
+                    times.append(time.perf_counter() - t0)
+                name = explog.KIND_NAMES[kind] + ("" if fsync else "_no_fsync")
+                out[name] = statistics.median(times)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # Recovery: kills of the stateful roles mid-round
 # ---------------------------------------------------------------------------------------------
@@ -227,10 +255,10 @@ def _summarise(per_role: dict) -> dict:
 
 
 def recovery(cfg_path: str, kills_per_role: int, run_dir: Path) -> dict:
-    """One job; every other round from round 4 a cluster head or the global server is killed a
+    """One job; every other round from round SKIP a cluster head or the global server is killed a
     few hundred ms into the round, alternately. Returns the per-role figures and the run's
     normal round time."""
-    first, n_kills = 4, 2 * kills_per_role
+    first, n_kills = SKIP, 2 * kills_per_role
     rounds = first + 2 * n_kills + 1
     cfg = config.load(cfg_path, DURABLE + [f"run.rounds={rounds}", "run.checkpoint_every=10"])
     timers: list[threading.Timer] = []
@@ -295,7 +323,7 @@ def main() -> int:
         print(json.dumps(res))
         return 0 if rep.ok else 1
 
-    rounds = 12 if args.quick else 40
+    rounds = 10 if args.quick else 40
     kills = 2 if args.quick else 10
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="fedhub-relbench-") as tmp:
@@ -306,6 +334,11 @@ def main() -> int:
               f"(median of {du['pairs']} paired rounds, A/B p25-p75 {du['ratio_p25']:.3f}-"
               f"{du['ratio_p75']:.3f}); driver-side wall {du['overhead_wall']:+.4f}; log "
               f"{du['log_bytes'] / 2**20:.1f} MiB", flush=True)
+        ap_cost = append_cost(base / "durable" / "replay" / "c0" / "experience.log", base)
+        per_round = ap_cost["collected"] + ap_cost["committed"]
+        print(f"log append with fsync: {', '.join(f'{k} {v * 1e3:.2f} ms' for k, v in ap_cost.items())}"
+              f" per record; one cluster's round {per_round * 1e3:.2f} ms = "
+              f"{per_round / du['no_log_round_s']:.4f} of a round", flush=True)
         rc = recovery(args.config, kills, base / "kills")
     by_role = _summarise(rc["per_role"])
     for role, d in by_role.items():
@@ -317,6 +350,8 @@ def main() -> int:
         "config": os.path.relpath(args.config, ROOT), "quick": args.quick,
         "durability_overhead": _r(du["overhead"], 4),
         "durability_overhead_wall": _r(du["overhead_wall"], 4),
+        "log_append_ms": {k: _r(v * 1e3) for k, v in ap_cost.items()},
+        "log_append_share_of_round": _r(per_round / du["no_log_round_s"], 4),
         "durable_round_ms": _r(du["durable_round_s"] * 1e3, 1),
         "no_log_round_ms": _r(du["no_log_round_s"] * 1e3, 1), "paired_rounds": du["pairs"],
         "ch_recovery_s": ch.get("recovery_s_p50"), "gs_recovery_s": gs.get("recovery_s_p50"),
