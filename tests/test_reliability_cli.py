@@ -106,7 +106,9 @@ def test_chaos_command_kills_a_cluster_head_of_a_live_run(tmp_path, start_up):
     assert fault["source"] == "fedhub chaos" and fault["role"] == "cluster_head"
     died = [e for e in _events(d, "actor_died") if e["pid"] == fault["pid"]]
     back = [e for e in _events(d, "actor_restarted") if e["name"] == fault["actor"]]
-    assert len(died) == 1 and died[0]["name"] == fault["actor"] and died[0]["t"] >= fault["t"]
+    # (no order between the fault's t and the death's: two processes write them, and the
+    # supervisor may record the death before `fedhub chaos` records its kill)
+    assert len(died) == 1 and died[0]["name"] == fault["actor"]
     assert len(back) == 1 and back[0]["t"] >= died[0]["t"] and back[0]["pid"] != fault["pid"]
     ver = _fedhub("verify", str(d), "--json")
     assert ver.returncode == 0, ver.stdout
