@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from fedhub.actors.calls import gather
-from fedhub.actors.learner import UPDATE_COLUMNS
+from fedhub.actors.learner import update_data
 from fedhub.actors.messages import ClusterRound, Collected, Diagnosis, LocalUpdates
 
 _TAG_SAMPLE = 0x5A
@@ -55,7 +55,8 @@ class ClusterHead:
         self.K, self.b, self.budget = int(p["K"]), int(p["b"]), int(p["budget"])
         meta = {k: np.dtype(v) for k, v in spec["meta"].items()}
         episode = {k: np.dtype(v) for k, v in spec["episode"].items()}
-        self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode)
+        self.n_step = int(cfg["dqn"].get("n_step", 1))
+        self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode, self.n_step)
         self.buffer = replay.make_replay(r["kind"], int(r["capacity"]), self.schema,
                                          alpha=r["alpha"], beta=r["beta0"], eps=r["eps"])
         self.ledger = energy.EnergyLedger(1 + self.cluster, int(cfg["topology"]["uavs_per_cluster"]))
@@ -122,7 +123,7 @@ class ClusterHead:
         """One EC-HFRL round of this cluster (plan: `scheduler.ClusterPlan.to_dict()`); returns a
         `ClusterRound` message."""
         from fedhub import metrics
-        from fedhub.rl import fedavg
+        from fedhub.rl import fedavg, schedules
 
         t = int(plan["round"])
         self.retries = []
@@ -152,11 +153,15 @@ class ClusterHead:
             indices = s.indices
             shares = split(self.K, min(len(self.learners), self.K))
             bounds = np.cumsum([0, *shares])
+            d = self.cfg["dqn"]
+            lr = schedules.lr_at(t, int(self.cfg["run"]["rounds"]), d["lr"], d.get("lr_end", d["lr"]),
+                                 d.get("lr_schedule", "constant"))
+            cols = update_data(s.data, self.n_step)
             calls = []
             for h, lo, hi in zip(self.learners[:len(shares)], bounds[:-1], bounds[1:], strict=True):
-                data = {c: s.data[c][lo:hi] for c in UPDATE_COLUMNS}
+                data = {c: v[lo:hi] for c, v in cols.items()}
                 w = s.weights[lo:hi]
-                calls.append(lambda h=h, data=data, w=w: h.update.remote(theta, target, data, w))
+                calls.append(lambda h=h, data=data, w=w: h.update.remote(theta, target, data, w, lr))
             replies = [LocalUpdates.from_wire(r) for r in self._gather(calls, "learner", t)]
             stacked = {k: np.concatenate([r.params[k] for r in replies]) for k in theta}
             td_abs = np.concatenate([r.td_abs for r in replies])
@@ -204,7 +209,7 @@ class ClusterHead:
         draws = metrics.n_pool_draws(self.b, int(p["diag_samples"]))
         rng = np.random.default_rng([self.seed, self.cluster, int(round_), _TAG_DIAG])
         s = self.buffer.sample(self.b, rng, k=draws)
-        data = {c: s.data[c] for c in UPDATE_COLUMNS}
+        data = update_data(s.data, self.n_step)
         [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner",
                             int(round_))
         subset, td_sub = metrics.high_td_subset(s.indices, td, p=float(p["high_td_p"]), return_td=True)

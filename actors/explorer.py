@@ -28,8 +28,10 @@ class Explorer:
     its previous incarnation already delivered.
     """
 
-    def __init__(self, env_name: str, env_params: dict, n_envs: int, n_uavs: int, seed: int, uid: int):
+    def __init__(self, env_name: str, env_params: dict, n_envs: int, n_uavs: int, seed: int, uid: int,
+                 n_step: int = 1, gamma: float = 0.99):
         from fedhub import envs
+        from fedhub.rl import nstep
 
         self.env_name, self.uid, self.seed = env_name, int(uid), int(seed)
         self.vec = envs.make_vec(env_name, n_envs=n_envs, n_uavs=n_uavs, seed=int(seed), **env_params)
@@ -40,6 +42,10 @@ class Explorer:
         self._rng: np.random.Generator | None = None
         self._pending: list[dict[str, np.ndarray]] = []  # surplus rows, oldest first
         self._n_pending = 0
+        # n-step returns are computed here, where one UAV's transitions are still in order and
+        # episodes run on across rounds; delivery lags n - 1 env steps behind the env.
+        self._nstep = (nstep.NStepAccumulator(n_step, gamma, self.vec.n_agents) if int(n_step) > 1
+                       else None)
         self.env_steps = 0
         self.produced = 0  # transitions (active rows) the env has produced
         self.delivered = 0
@@ -83,6 +89,9 @@ class Explorer:
         rows["episode_id"] = (rows["episode_id"].astype(np.int64)
                               + self.uid * _EP_UID + first * _EP_ROUND)
         self._obs = st.obs
+        if self._nstep is not None:
+            ready = self._nstep.push(rows)
+            return ready if ready is not None else {k: v[:0] for k, v in rows.items()}
         return rows
 
     def collect(self, round_: int, params: dict, eps: float, n: int) -> dict:

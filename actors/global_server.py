@@ -40,7 +40,8 @@ class GlobalServer:
                                    leach_p=float(p["leach_p"]), energy_aware=bool(p["energy_aware_leach"]))
         seed = int(np.random.default_rng([self.seed, _TAG_INIT]).integers(2**31))
         self.theta = dqn.init_params(int(spec["obs_dim"]), int(spec["n_actions"]),
-                                     tuple(cfg["dqn"]["hidden"]), seed)
+                                     tuple(cfg["dqn"]["hidden"]), seed,
+                                     dueling=bool(cfg["dqn"].get("dueling", False)))
         self.target = {k: v.copy() for k, v in self.theta.items()}
         self.cluster_heads: list = []
         self.evals: list[tuple[int, float]] = []  # (round, test success rate)
@@ -59,10 +60,11 @@ class GlobalServer:
     # ---- helpers ---------------------------------------------------------------------------
 
     def epsilon(self, t: int) -> float:
-        from fedhub.rl import policy
+        from fedhub.rl import schedules
 
         e = self.cfg["explore"]
-        return policy.linear_epsilon(t, e["eps_start"], e["eps_end"], int(e["eps_decay_rounds"]))
+        return schedules.epsilon_at(t, e["eps_start"], e["eps_end"], int(e["eps_decay_rounds"]),
+                                    e.get("eps_schedule", "linear"))
 
     def beta(self, t: int) -> float:
         from fedhub.rl import replay

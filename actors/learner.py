@@ -14,6 +14,18 @@ from fedhub.actors.messages import LocalUpdates
 
 #: The columns an update needs; the cluster head sends only these.
 UPDATE_COLUMNS = ("obs", "action", "reward", "next_obs", "done")
+#: With n-step returns: the learner's column <- the replay's n-step column (`fedhub.rl.nstep`).
+NSTEP_UPDATE_COLUMNS = {"obs": "obs", "action": "action", "reward": "ret_n", "next_obs": "next_obs_n",
+                        "done": "done_n", "discount": "discount_n"}
+
+
+def update_data(columns: dict, n_step: int) -> dict:
+    """The update's input from sampled replay columns: the 1-step columns, or for n_step > 1
+    the n-step return, bootstrap obs, done and per-transition discount γ^m under the 1-step
+    names (plus ``discount``)."""
+    if int(n_step) <= 1:
+        return {c: columns[c] for c in UPDATE_COLUMNS}
+    return {c: columns[src] for c, src in NSTEP_UPDATE_COLUMNS.items()}
 
 
 def dqn_config(dqn: dict, local_steps: int, torch_threads: int):
@@ -24,7 +36,8 @@ def dqn_config(dqn: dict, local_steps: int, torch_threads: int):
         hidden=tuple(dqn["hidden"]), lr=dqn["lr"], gamma=dqn["gamma"], optimizer=dqn["optimizer"],
         local_steps=int(local_steps), huber_delta=dqn["huber_delta"],
         grad_clip=(dqn["grad_clip"] or None), double_dqn=dqn["double_dqn"], backend=dqn["backend"],
-        torch_threads=int(torch_threads))
+        loss=dqn.get("loss", "huber"), dueling=bool(dqn.get("dueling", False)),
+        n_step=int(dqn.get("n_step", 1)), torch_threads=int(torch_threads))
 
 
 class Learner:
@@ -37,10 +50,11 @@ class Learner:
         self.learner = dqn_mod.BatchedLearner(int(obs_dim), int(n_actions), self.cfg)
         self.calls = 0
 
-    def update(self, theta: dict, target: dict, data: dict, weights: np.ndarray) -> dict:
-        """k local updates from θ (data columns [k, b, ...]) as a `LocalUpdates` message: stacked
-        params, |δ| [k, b], loss [k]."""
-        res = self.learner.update(theta, target, data, weights)
+    def update(self, theta: dict, target: dict, data: dict, weights: np.ndarray,
+               lr: float | None = None) -> dict:
+        """k local updates from θ (data columns [k, b, ...], `update_data`) at learning rate `lr`
+        (None: the config's) as a `LocalUpdates` message: stacked params, |δ| [k, b], loss [k]."""
+        res = self.learner.update(theta, target, data, weights, lr)
         self.calls += 1
         return LocalUpdates(res.params, res.td_abs, res.loss).to_wire()
 

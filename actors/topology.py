@@ -73,7 +73,8 @@ def build(system, cfg: dict, run_dir: str | None, timeout: float = 120.0) -> Top
         for i in range(n_exp):
             uid = c * n_exp + i
             row.append(system.spawn(Explorer, name=explorer_name(c, i),
-                                    args=(env_name, env_params, n_envs, uavs_per_env, seed, uid),
+                                    args=(env_name, env_params, n_envs, uavs_per_env, seed, uid,
+                                          int(cfg["dqn"].get("n_step", 1)), float(cfg["dqn"]["gamma"])),
                                     restart=restart, labels={"role": "explorer", "cluster": str(c)}))
         explorers.append(row)
     spec = rt.get(explorers[0][0].spec.remote(), timeout=timeout)

@@ -137,6 +137,12 @@ class DQNConfig:
     huber_delta: float = F(1.0, "Huber loss δ", gt=0.0)
     double_dqn: bool = F(True, "double DQN target: online network picks the action, target values it")
     backend: str = F("bmm", "batched K-learner computation", choices=("bmm", "vmap"))
+    n_step: int = F(1, "n of n-step returns (explorers compute them; 1: one-step TD)", ge=1, le=32)
+    dueling: bool = F(False, "dueling heads: Q = V(s) + A(s, a) - mean_a A(s, a)")
+    loss: str = F("huber", "TD loss: Huber (threshold huber_delta) or mse (½ δ²)", choices=("huber", "mse"))
+    lr_schedule: str = F("constant", "learning rate over the run: constant, or annealed to lr_end",
+                         choices=("constant", "linear", "cosine"))
+    lr_end: float = F(1e-4, "learning rate at the last round when lr_schedule anneals", gt=0.0, le=1.0)
 
 
 @dataclass
@@ -146,6 +152,9 @@ class ExploreConfig:
     eps_start: float = F(1.0, "ε at round 0", ge=0.0, le=1.0)
     eps_end: float = F(0.05, "ε after eps_decay_rounds", ge=0.0, le=1.0)
     eps_decay_rounds: int = F(50, "rounds over which ε falls linearly from eps_start to eps_end", ge=1)
+    eps_schedule: str = F("linear", "ε over rounds: linear to eps_end at eps_decay_rounds, or "
+                          "exponential (gap to eps_end shrinks to 1 % at eps_decay_rounds)",
+                          choices=("linear", "exponential"))
 
 
 @dataclass

@@ -30,7 +30,8 @@ from fedhub.envs.sd_fire import SDFireParams, SDFireVec
 
 __all__ = [
     "ACTION_NAMES", "ENV_NAMES", "EPISODE_COLUMNS", "META_COLUMNS", "CoreParams", "Outcome",
-    "PDChemParams", "SDFireParams", "UAVParallelEnv", "VecStep", "VecUAVEnv", "evaluate",
+    "BASELINES", "PDChemParams", "SDFireParams", "UAVParallelEnv", "VecStep", "VecUAVEnv",
+    "baseline_names", "baseline_policy", "evaluate", "strongest_baseline",
     "failure_probability", "heuristic_policy", "key_indicator", "make", "make_vec",
     "params_class", "power", "random_policy",
 ]
@@ -127,21 +128,49 @@ def heuristic_policy(vec: VecUAVEnv) -> Callable[[np.ndarray], np.ndarray]:
     return vec.heuristic_actions
 
 
+#: Hand-written reference policies by name, per world: name -> the vec method computing them.
+#: "heuristic" is hazard-blind; "lead_pursuit" (SD-Fire) and "plume_aware" (PD-Chem) are the
+#: stronger controllers of docs/envs.md, "Reference policies" (they know what the learner senses
+#: only partly: the fire head's velocity, the plume's field).
+BASELINES: dict[str, dict[str, str]] = {
+    "pd_chem": {"heuristic": "heuristic_actions", "plume_aware": "plume_aware_actions"},
+    "sd_fire": {"heuristic": "heuristic_actions", "lead_pursuit": "lead_pursuit_actions"},
+}
+
+
+def baseline_names(name: str) -> tuple[str, ...]:
+    """The policy names `evaluate(name, <policy>, ...)` accepts for world `name`."""
+    _world(name)
+    return ("random", *BASELINES[name])
+
+
+def strongest_baseline(name: str) -> str:
+    """The strongest hand-written policy of a world (measured in docs/envs.md)."""
+    _world(name)
+    return {"pd_chem": "plume_aware", "sd_fire": "lead_pursuit"}[name]
+
+
+def baseline_policy(vec: VecUAVEnv, policy: str, seed: int = 0) -> Callable[[np.ndarray], np.ndarray]:
+    """The named reference policy (`baseline_names(vec.name)`) acting on `vec`'s observations."""
+    names = baseline_names(vec.name)
+    if policy not in names:
+        raise ValueError(f"unknown policy {policy!r} for {vec.name}; allowed: {list(names)} or a callable")
+    if policy == "random":
+        return random_policy(vec, np.random.default_rng([seed, 1]))
+    return getattr(vec, BASELINES[vec.name][policy])
+
+
 def evaluate(name: str, policy, n_episodes: int, seed: int, n_uavs: int = 1, **overrides) -> dict:
     """Run `n_episodes` episodes (one per instance, fresh hazards) of `n_uavs` UAVs under `policy`.
 
     `policy` is `obs -> actions` (e.g. `heuristic_policy(make_vec(name))`, a Q-network's greedy
-    policy), or the string "random" / "heuristic". Rates are over UAV-episodes.
+    policy), or a name of `baseline_names(name)`: "random", "heuristic", "lead_pursuit"
+    (SD-Fire), "plume_aware" (PD-Chem). Rates are over UAV-episodes; the same (name, n_episodes,
+    seed, n_uavs, overrides) give the same episodes whatever the policy.
     """
     vec = make_vec(name, n_episodes, n_uavs, seed, auto_reset=False, **overrides)
     obs = vec.reset(seed=seed)
-    if isinstance(policy, str):
-        if policy not in ("random", "heuristic"):
-            raise ValueError(f"unknown policy {policy!r}; allowed: 'random', 'heuristic' or a callable")
-        act = (random_policy(vec, np.random.default_rng([seed, 1])) if policy == "random"
-               else heuristic_policy(vec))
-    else:
-        act = policy
+    act = baseline_policy(vec, policy, seed) if isinstance(policy, str) else policy
     ret = np.zeros(vec.n_agents)
     e_fly = np.zeros(vec.n_agents)
     while vec.running.any():

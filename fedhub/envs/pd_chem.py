@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fedhub.envs import power
-from fedhub.envs.core import DIRECTIONS, CoreParams, VecUAVEnv, _range, rows_of
+from fedhub.envs.core import DIRECTIONS, CoreParams, VecUAVEnv, _range, failure_probability, rows_of
 
 # Briggs (1973) open-country dispersion: sigma_y = ay x (1 + 1e-4 x)^-1/2, sigma_z = az x (1 + bz x)^pz.
 BRIGGS = {
@@ -223,4 +223,28 @@ class PDChemVec(VecUAVEnv):
     def heuristic_actions(self, obs: np.ndarray) -> np.ndarray:
         rel = obs[:, 6:9].astype(np.float64)
         score = rel @ DIRECTIONS[:10].T
+        return score.argmax(1).astype(np.int64)
+
+    def plume_aware_actions(self, obs: np.ndarray, risk_weight: float = 20.0) -> np.ndarray:
+        """Close on the goal along the gradient of lower exposure (a stronger hand-written path).
+
+        Each step it scores the 10 moves by progress towards the goal (cosine of the move with
+        the goal vector) minus `risk_weight` times the failure probability F(Z) at the position
+        the move leads to, Z being the world's own hazard field there, and takes the best move.
+        Far from the plume F is 0 and this is the straight line; near it, it climbs over or
+        sidesteps the plume where the exposure falls fastest. It knows the hazard field, which
+        the learner only samples through its noisy sensor. `obs` must hold every slot.
+        """
+        p = self.params
+        if len(obs) != self.n_agents:
+            raise ValueError(f"plume_aware_actions needs all {self.n_agents} rows, got {len(obs)}")
+        rel = obs[:, 6:9].astype(np.float64)
+        unit = rel / np.maximum(np.linalg.norm(rel, axis=1, keepdims=True), 1e-9)
+        moves = DIRECTIONS[:10]
+        score = unit @ moves.T  # [n, 10]
+        slots = np.arange(self.n_agents)
+        for k, d in enumerate(moves):
+            nxt = self.pos + d * (p.speed_mps * p.dt_s)
+            z = self.hazard_from_concentration(self.concentration(nxt, slots))
+            score[:, k] -= risk_weight * failure_probability(z, p.probit_slope, p.probit_z50)
         return score.argmax(1).astype(np.int64)

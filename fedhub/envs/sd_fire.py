@@ -82,6 +82,10 @@ class SDFireParams(CoreParams):
     """Slope of the failure probit F(Z)."""
     probit_z50: float = 0.7
     """Z with a 1/2 failure probability per step."""
+    obs_kinematics: bool = False
+    """Add 5 interception features to the observation (13 -> 18): the target's velocity relative
+    to the UAV (3, / max_speed_mps), the distance to the target (/ goal_scale_m) and the UAV's
+    speed (/ max_speed_mps). Off: the paper's 13-feature observation, unchanged."""
 
 
 def length_to_breadth(midflame_wind_mps: np.ndarray) -> np.ndarray:
@@ -96,8 +100,12 @@ class SDFireVec(VecUAVEnv):
 
     name = "sd_fire"
     n_actions = len(DIRECTIONS) + 1
-    n_extra_obs = 1
     kinetic_energy = True
+
+    @property
+    def n_extra_obs(self) -> int:
+        """Z_heat, plus the 5 interception features when `obs_kinematics` is on."""
+        return 6 if self.params.obs_kinematics else 1
 
     def _init_world(self) -> None:
         A = self.n_agents
@@ -241,7 +249,17 @@ class SDFireVec(VecUAVEnv):
 
     def _extra_obs(self, idx) -> np.ndarray:
         # Airframe temperature proxy: own heat load as Z_heat (an onboard thermistor, noiseless).
-        return self.hazard_from_heat(rows_of(self.heat, idx))[:, None]
+        z_heat = self.hazard_from_heat(rows_of(self.heat, idx))[:, None]
+        if not self.params.obs_kinematics:
+            return z_heat
+        p = self.params
+        v = rows_of(self.vel, idx)
+        rel_v = np.zeros_like(v)
+        rel_v[:, :2] = rows_of(self.wind, idx) * rows_of(self.r_head, idx)[:, None]
+        rel_v -= v
+        dist = norm_rows(rows_of(self.goal, idx) - rows_of(self.pos, idx))
+        return np.concatenate([z_heat, rel_v / p.max_speed_mps, (dist / p.goal_scale_m)[:, None],
+                               (norm_rows(v) / p.max_speed_mps)[:, None]], axis=1)
 
     def field_slice(self, inst: int, xs: np.ndarray, ys: np.ndarray, z: float, time_s=None) -> np.ndarray:
         """Radiant flux / flame flux on the grid xs x ys at altitude z for instance `inst` (rendering)."""
@@ -262,3 +280,50 @@ class SDFireVec(VecUAVEnv):
         score = err @ DIRECTIONS.T
         score[:, -1] = 0.05  # coast unless some direction reduces the error noticeably
         return score.argmax(1).astype(np.int64)
+
+    def head_velocity(self) -> np.ndarray:
+        """The fire head's velocity per slot, m/s [n_agents, 3] (the target point moves with it)."""
+        v = np.zeros((self.n_agents, 3))
+        v[:, :2] = self.wind * self.r_head[:, None]
+        return v
+
+    def lead_pursuit_actions(self, obs: np.ndarray, slow_radius_m: float = 200.0,
+                             approach_speed_mps: float = 11.0) -> np.ndarray:
+        """Lead pursuit with a safe approach speed (a stronger hand-written interceptor).
+
+        Aims at the predicted meeting point with the fire head, rel + v_head·τ, where τ solves
+        |rel + v_head·τ| = s·τ for the planned speed s; s is full speed until the target is within
+        `slow_radius_m`, then `approach_speed_mps` (below the turbulence speed, fast enough to keep
+        the heat load cooling). Each step it takes the action (incl. coast and brake) whose
+        one-step velocity, under the world's own drag and braking rules, is closest to that
+        desired velocity. It knows the head's velocity (`head_velocity`), which the learner's
+        observation does not carry unless `obs_target_velocity` is on; everything else it reads
+        from the observation. `obs` must hold every slot (rows in slot order).
+        """
+        p = self.params
+        if len(obs) != self.n_agents:
+            raise ValueError(f"lead_pursuit_actions needs all {self.n_agents} rows, got {len(obs)}")
+        rel = obs[:, 6:9].astype(np.float64) * p.goal_scale_m
+        v = obs[:, 3:6].astype(np.float64) * p.max_speed_mps
+        vh = self.head_velocity()
+        dist = np.linalg.norm(rel, axis=1)
+        s = np.where(dist > slow_radius_m, p.max_speed_mps, approach_speed_mps)
+        # |rel + vh τ|² = s² τ²  ->  (|vh|² - s²) τ² + 2 (rel·vh) τ + |rel|² = 0, smallest τ > 0.
+        a = (vh * vh).sum(1) - s * s
+        b = 2.0 * (rel * vh).sum(1)
+        c = dist * dist
+        disc = np.maximum(b * b - 4.0 * a * c, 0.0)
+        tau = np.where(a < 0, (-b - np.sqrt(disc)) / np.minimum(2.0 * a, -1e-9), dist / s)
+        aim = rel + vh * np.maximum(tau, 0.0)[:, None]
+        v_des = aim / np.maximum(np.linalg.norm(aim, axis=1, keepdims=True), 1e-9) * s[:, None]
+        # One-step velocity of every action (the world's _move rules, before the speed limit).
+        acc = self._accel_table[None, :BRAKE, :] + np.zeros((len(obs), 1, 1))
+        speed0 = np.linalg.norm(v, axis=1)
+        scale = np.minimum(p.accel_mps2, speed0 / p.dt_s) / np.maximum(speed0, 1e-9)
+        brake = -v * scale[:, None]
+        acc = np.concatenate([acc, brake[:, None, :]], axis=1)  # [n, 12, 3]
+        v1 = v[:, None, :] + (acc - p.drag_per_s * v[:, None, :]) * p.dt_s
+        sp = np.linalg.norm(v1, axis=2, keepdims=True)
+        v1 *= np.minimum(1.0, p.max_speed_mps / np.maximum(sp, 1e-9))
+        err = np.linalg.norm(v1 - v_des[:, None, :], axis=2)
+        return err.argmin(1).astype(np.int64)

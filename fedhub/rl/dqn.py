@@ -8,7 +8,12 @@ through ``torch.func.vmap(grad(...))`` (``vmap``). `loop_update` is the plain re
 separate ``nn.Module`` learners with torch's own optimizers, one after another.
 
 Parameters cross process boundaries as `Params`: flat dicts of float32 numpy arrays
-``l{i}.weight`` [out, in] / ``l{i}.bias`` [out], layers Linear -> ReLU -> ... -> Linear.
+``l{i}.weight`` [out, in] / ``l{i}.bias`` [out], layers Linear -> ReLU -> ... -> Linear; a
+dueling network adds the value head ``v.weight`` / ``v.bias`` (`fedhub.rl.policy`).
+
+Targets: y = r + γ (1 - done) Q_target(s', a*) with a* from the online network (double DQN), or,
+when the data carry a ``discount`` column (n-step returns, `fedhub.rl.nstep`), y = R_n +
+discount (1 - done_n) Q_target(s_n, a*).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ Params = dict[str, np.ndarray]
 
 BACKENDS = ("bmm", "vmap")
 OPTIMIZERS = ("adam", "sgd")
+LOSSES = ("huber", "mse")
 
 
 @dataclass
@@ -43,6 +49,14 @@ class DQNConfig:
     """gradient steps each learner takes per round, all on its own minibatch of b transitions"""
     huber_delta: float = 1.0
     """Huber loss threshold: quadratic for |δ| below it, linear above"""
+    loss: str = "huber"
+    """TD loss per transition: "huber" (threshold huber_delta) or "mse" (½ δ², Huber's quadratic
+    part everywhere)"""
+    dueling: bool = False
+    """dueling heads: Q = V(s) + A(s, a) - mean_a A(s, a) on the last hidden layer"""
+    n_step: int = 1
+    """n of the n-step returns in the data (the explorers compute them; the learner reads the
+    per-transition discount γ^m from the data when n > 1)"""
     grad_clip: float | None = None
     """clip each learner's gradient to this global L2 norm (None: no clipping)"""
     adam_betas: tuple[float, float] = (0.9, 0.999)
@@ -67,6 +81,10 @@ class DQNConfig:
             raise ValueError(f"dqn.backend {self.backend!r} unknown; allowed: {BACKENDS}")
         if self.local_steps < 1:
             raise ValueError(f"dqn.local_steps must be >= 1, got {self.local_steps}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"dqn.loss {self.loss!r} unknown; allowed: {LOSSES}")
+        if self.n_step < 1:
+            raise ValueError(f"dqn.n_step must be >= 1, got {self.n_step}")
 
 
 class UpdateResult(NamedTuple):
@@ -74,15 +92,17 @@ class UpdateResult(NamedTuple):
 
     params: Params  # stacked: every array has a leading axis K
     td_abs: np.ndarray  # float32 [K, b]: |δ| of each sampled transition under θ (before any step)
-    loss: np.ndarray  # float32 [K]: each learner's IS-weighted Huber loss under θ (before any step)
+    loss: np.ndarray  # float32 [K]: each learner's IS-weighted TD loss under θ (before any step)
 
 
 def layer_sizes(obs_dim: int, n_actions: int, hidden) -> list[int]:
     return [int(obs_dim), *(int(h) for h in hidden), int(n_actions)]
 
 
-def init_params(obs_dim: int, n_actions: int, hidden=(128, 128), seed: int = 0) -> Params:
-    """Fresh Q-network parameters, U(-1/√fan_in, 1/√fan_in) like torch's nn.Linear default."""
+def init_params(obs_dim: int, n_actions: int, hidden=(128, 128), seed: int = 0,
+                dueling: bool = False) -> Params:
+    """Fresh Q-network parameters, U(-1/√fan_in, 1/√fan_in) like torch's nn.Linear default
+    (a dueling value head is drawn after the l-chain, which is the same as without it)."""
     rng = np.random.default_rng(seed)
     sizes = layer_sizes(obs_dim, n_actions, hidden)
     params: Params = {}
@@ -90,6 +110,10 @@ def init_params(obs_dim: int, n_actions: int, hidden=(128, 128), seed: int = 0) 
         bound = 1.0 / math.sqrt(fan_in)
         params[f"l{i}.weight"] = rng.uniform(-bound, bound, (fan_out, fan_in)).astype(np.float32)
         params[f"l{i}.bias"] = rng.uniform(-bound, bound, (fan_out,)).astype(np.float32)
+    if dueling:
+        bound = 1.0 / math.sqrt(sizes[-2])
+        params["v.weight"] = rng.uniform(-bound, bound, (1, sizes[-2])).astype(np.float32)
+        params["v.bias"] = rng.uniform(-bound, bound, (1,)).astype(np.float32)
     return params
 
 
@@ -108,7 +132,8 @@ def td_abs(theta: Params, target: Params, data: dict[str, np.ndarray], gamma: fl
     a_star = (policy.q_values(theta, data["next_obs"]) if double_dqn else q_next_target).argmax(-1)
     next_v = np.take_along_axis(q_next_target, a_star[..., None], axis=-1)[..., 0]
     not_done = 1.0 - np.asarray(data["done"], dtype=np.float32)
-    y = np.asarray(data["reward"], dtype=np.float32) + np.float32(gamma) * not_done * next_v
+    discount = np.asarray(data["discount"], np.float32) if "discount" in data else np.float32(gamma)
+    y = np.asarray(data["reward"], dtype=np.float32) + discount * not_done * next_v
     return np.abs(q_sa - y).astype(np.float32)
 
 
@@ -118,18 +143,27 @@ def td_abs(theta: Params, target: Params, data: dict[str, np.ndarray], gamma: fl
 class QNet(nn.Module):
     """The Q-network as a module whose parameter names are exactly the `Params` keys."""
 
-    def __init__(self, sizes: list[int]):
+    def __init__(self, sizes: list[int], dueling: bool = False):
         super().__init__()
         self.n = len(sizes) - 1
+        self.dueling = bool(dueling)
         for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
             setattr(self, f"l{i}", nn.Linear(a, b))
+        if self.dueling:
+            self.v = nn.Linear(sizes[-2], 1)
 
     def forward(self, x):
-        for i in range(self.n):
-            x = getattr(self, f"l{i}")(x)
-            if i < self.n - 1:
-                x = torch.relu(x)
-        return x
+        for i in range(self.n - 1):
+            x = torch.relu(getattr(self, f"l{i}")(x))
+        adv = getattr(self, f"l{self.n - 1}")(x)
+        if not self.dueling:
+            return adv
+        return _combine(self.v(x), adv)
+
+
+def _combine(value: torch.Tensor, adv: torch.Tensor) -> torch.Tensor:
+    """Dueling aggregation Q = V + A - mean_a A (the same as `policy.q_values`)."""
+    return value + (adv - adv.mean(dim=-1, keepdim=True))
 
 
 def _t(x, dtype=torch.float32) -> torch.Tensor:
@@ -145,6 +179,8 @@ def _batch_tensors(data: dict[str, np.ndarray], weights) -> dict[str, torch.Tens
         # `done` must mean *terminated*: a truncated episode still bootstraps from next_obs.
         "not_done": 1.0 - _t(data["done"]),
         "weights": _t(weights),
+        # n-step data carry their own γ^m per transition; 1-step data use the config's γ.
+        "discount": _t(data["discount"]) if "discount" in data else None,
     }
 
 
@@ -153,22 +189,34 @@ def _huber(delta: torch.Tensor, kappa: float) -> torch.Tensor:
     return torch.where(a < kappa, 0.5 * delta * delta, kappa * (a - 0.5 * kappa))
 
 
+def td_loss(delta: torch.Tensor, cfg: DQNConfig) -> torch.Tensor:
+    """Per-transition TD loss of the config: Huber(δ; huber_delta) or ½ δ²."""
+    if cfg.loss == "mse":
+        return 0.5 * delta * delta
+    return _huber(delta, cfg.huber_delta)
+
+
 def _forward_shared(params: Params | dict[str, torch.Tensor], x: torch.Tensor, n: int) -> torch.Tensor:
     """One network (unstacked params) applied to x [..., in]."""
-    for i in range(n):
-        x = torch.matmul(x, params[f"l{i}.weight"].T) + params[f"l{i}.bias"]
-        if i < n - 1:
-            x = torch.relu(x)
-    return x
+    for i in range(n - 1):
+        x = torch.relu(torch.matmul(x, params[f"l{i}.weight"].T) + params[f"l{i}.bias"])
+    adv = torch.matmul(x, params[f"l{n - 1}.weight"].T) + params[f"l{n - 1}.bias"]
+    if "v.weight" not in params:
+        return adv
+    return _combine(torch.matmul(x, params["v.weight"].T) + params["v.bias"], adv)
 
 
 def _forward_stacked(params: dict[str, torch.Tensor], x: torch.Tensor, n: int) -> torch.Tensor:
     """K networks (params [K, ...]) applied to their own inputs x [K, b, in] by batched matmuls."""
-    for i in range(n):
-        x = torch.baddbmm(params[f"l{i}.bias"].unsqueeze(1), x, params[f"l{i}.weight"].transpose(1, 2))
-        if i < n - 1:
-            x = torch.relu(x)
-    return x
+    def lin(name: str, h: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(params[f"{name}.bias"].unsqueeze(1), h, params[f"{name}.weight"].transpose(1, 2))
+
+    for i in range(n - 1):
+        x = torch.relu(lin(f"l{i}", x))
+    adv = lin(f"l{n - 1}", x)
+    if "v.weight" not in params:
+        return adv
+    return _combine(lin("v", x), adv)
 
 
 class _Optimizer:
@@ -177,8 +225,9 @@ class _Optimizer:
     State starts fresh every round: a local update is a short run from θ_t. (Easy to overlook:
     with local_steps=1, fresh Adam's first step is lr·sign(g) per coordinate.)"""
 
-    def __init__(self, cfg: DQNConfig, params: list[torch.Tensor]):
+    def __init__(self, cfg: DQNConfig, params: list[torch.Tensor], lr: float | None = None):
         self.cfg = cfg
+        self.lr = float(cfg.lr if lr is None else lr)
         self.t = 0
         if cfg.optimizer == "adam":
             self.m = [torch.zeros_like(p) for p in params]
@@ -196,7 +245,7 @@ class _Optimizer:
         self.t += 1
         if cfg.optimizer == "sgd":
             for p, g in zip(params, grads, strict=True):
-                p.add_(g, alpha=-cfg.lr)
+                p.add_(g, alpha=-self.lr)
             return
         b1, b2 = cfg.adam_betas
         bc1, bc2 = 1 - b1**self.t, 1 - b2**self.t
@@ -204,7 +253,7 @@ class _Optimizer:
             m.lerp_(g, 1 - b1)
             v.mul_(b2).addcmul_(g, g, value=1 - b2)
             denom = (v.sqrt() / math.sqrt(bc2)).add_(cfg.adam_eps)
-            p.addcdiv_(m, denom, value=-cfg.lr / bc1)
+            p.addcdiv_(m, denom, value=-self.lr / bc1)
 
 
 class BatchedLearner:
@@ -221,14 +270,17 @@ class BatchedLearner:
         if self.cfg.torch_threads:
             torch.set_num_threads(int(self.cfg.torch_threads))
         self.names = [f"l{i}.{part}" for i in range(self.n) for part in ("weight", "bias")]
-        self.shapes = {name: tuple(v.shape) for name, v in init_params(obs_dim, n_actions, self.cfg.hidden).items()}
+        if self.cfg.dueling:
+            self.names += list(policy.VALUE_HEAD)
+        self.shapes = {name: tuple(v.shape) for name, v in
+                       init_params(obs_dim, n_actions, self.cfg.hidden, dueling=self.cfg.dueling).items()}
         if self.cfg.backend == "vmap":
             from torch.func import functional_call, grad_and_value, vmap
 
-            net = QNet(self.sizes)
+            net = QNet(self.sizes, self.cfg.dueling)
             cfg_ = self.cfg
 
-            def loss_fn(p, obs, action, reward, next_obs, not_done, weights, q_next_target):
+            def loss_fn(p, obs, action, reward, next_obs, not_done, weights, q_next_target, discount):
                 q = functional_call(net, p, (obs,))
                 q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
                 if cfg_.double_dqn:
@@ -236,19 +288,21 @@ class BatchedLearner:
                 else:
                     a_star = q_next_target.argmax(-1)
                 next_v = q_next_target.gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
-                y = (reward + cfg_.gamma * not_done * next_v).detach()
+                y = (reward + discount * not_done * next_v).detach()
                 delta = q_sa - y
-                loss = (weights * _huber(delta, cfg_.huber_delta)).mean()
+                loss = (weights * td_loss(delta, cfg_)).mean()
                 return loss, delta.detach().abs()
 
             self._vgrad = vmap(grad_and_value(loss_fn, has_aux=True))
 
-    def update(self, theta: Params, target: Params, data: dict[str, np.ndarray], weights: np.ndarray) -> UpdateResult:
+    def update(self, theta: Params, target: Params, data: dict[str, np.ndarray], weights: np.ndarray,
+               lr: float | None = None) -> UpdateResult:
         """K local updates from θ: ``data`` columns [K, b, ...] (obs, action, reward, next_obs,
-        done = terminated), ``weights`` [K, b] IS weights. Returns stacked params [K, ...],
-        |δ| [K, b] and loss [K], both measured under θ before the first local step (the standard
-        PER choice: every learner starts from the same θ, so a transition drawn by several
-        learners gets the same |δ| from each)."""
+        done = terminated, and for n-step data the per-transition ``discount``), ``weights``
+        [K, b] IS weights, ``lr`` this round's learning rate (None: the config's). Returns
+        stacked params [K, ...], |δ| [K, b] and loss [K], both measured under θ before the first
+        local step (the standard PER choice: every learner starts from the same θ, so a
+        transition drawn by several learners gets the same |δ| from each)."""
         cfg = self.cfg
         for name, params in (("theta", theta), ("target", target)):
             shapes = {key: tuple(v.shape) for key, v in params.items()}
@@ -261,17 +315,18 @@ class BatchedLearner:
                 f"and {tuple(d['weights'].shape)}"
             )
         k = d["obs"].shape[0]
+        discount = d["discount"] if d["discount"] is not None else torch.full_like(d["reward"], cfg.gamma)
         tgt = {name: _t(target[name]) for name in self.names}
         with torch.no_grad():
             q_next_target = _forward_shared(tgt, d["next_obs"], self.n)  # [K, b, A], fixed all round
         plist = [_t(theta[name]).expand(k, *theta[name].shape).clone() for name in self.names]
-        opt = _Optimizer(cfg, plist)
+        opt = _Optimizer(cfg, plist, lr)
         td0 = loss0 = None
         for step in range(cfg.local_steps):
             if cfg.backend == "vmap":
                 grads_d, (loss, td) = self._vgrad(
                     dict(zip(self.names, plist, strict=True)), d["obs"], d["action"], d["reward"], d["next_obs"],
-                    d["not_done"], d["weights"], q_next_target,
+                    d["not_done"], d["weights"], q_next_target, discount,
                 )
                 grads = [grads_d[name] for name in self.names]
                 loss = loss.detach()
@@ -287,9 +342,9 @@ class BatchedLearner:
                     else:
                         a_star = q_next_target.argmax(-1)
                     next_v = q_next_target.gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
-                    y = d["reward"] + cfg.gamma * d["not_done"] * next_v
+                    y = d["reward"] + discount * d["not_done"] * next_v
                 delta = q_sa - y
-                loss_k = (d["weights"] * _huber(delta, cfg.huber_delta)).mean(-1)  # [K]
+                loss_k = (d["weights"] * td_loss(delta, cfg)).mean(-1)  # [K]
                 # The K losses are independent, so d(Σ_k loss_k)/dθ_k is exactly learner k's gradient.
                 # Easy to overlook: the weight grads come back in the transposed layout of the
                 # W^T views used by baddbmm; Adam's elementwise ops on mixed strides run several
@@ -304,7 +359,8 @@ class BatchedLearner:
         return UpdateResult(out, td0.numpy().astype(np.float32), loss0.numpy().astype(np.float32))
 
 
-def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weights: np.ndarray, cfg: DQNConfig) -> UpdateResult:
+def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weights: np.ndarray, cfg: DQNConfig,
+                lr: float | None = None) -> UpdateResult:
     """Reference for `BatchedLearner.update`: K separate nn.Module learners with torch.optim,
     updated one after another. Same inputs, same result up to float rounding; slower."""
     obs_dim, n_actions = theta["l0.weight"].shape[1], theta[f"l{policy.n_layers(theta) - 1}.bias"].shape[0]
@@ -313,27 +369,33 @@ def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weig
         torch.set_num_threads(int(cfg.torch_threads))
     d = _batch_tensors(data, weights)
     k = d["obs"].shape[0]
-    target_net = QNet(sizes)
+    target_net = QNet(sizes, cfg.dueling)
     target_net.load_state_dict({name: _t(v) for name, v in target.items()})
     theta_t = {name: _t(v) for name, v in theta.items()}
-    net = QNet(sizes)  # one module, reloaded with θ for each learner (construction is costly)
+    net = QNet(sizes, cfg.dueling)  # one module, reloaded with θ for each learner (construction is costly)
     outs, tds, losses = [], [], []
+    lr = float(cfg.lr if lr is None else lr)
     for i in range(k):
         net.load_state_dict(theta_t)
         if cfg.optimizer == "adam":
-            opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, betas=cfg.adam_betas, eps=cfg.adam_eps)
+            opt = torch.optim.Adam(net.parameters(), lr=lr, betas=cfg.adam_betas, eps=cfg.adam_eps)
         else:
-            opt = torch.optim.SGD(net.parameters(), lr=cfg.lr)
+            opt = torch.optim.SGD(net.parameters(), lr=lr)
         obs, action, reward = d["obs"][i], d["action"][i], d["reward"][i]
         next_obs, not_done, w = d["next_obs"][i], d["not_done"][i], d["weights"][i]
+        disc = d["discount"][i] if d["discount"] is not None else cfg.gamma
         with torch.no_grad():
             q_next_target = target_net(next_obs)
         for step in range(cfg.local_steps):
             q_sa = net(obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)
             with torch.no_grad():
                 a_star = (net(next_obs) if cfg.double_dqn else q_next_target).argmax(-1)
-                y = reward + cfg.gamma * not_done * q_next_target.gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
-            loss = (w * nn.functional.huber_loss(q_sa, y, reduction="none", delta=cfg.huber_delta)).mean()
+                y = reward + disc * not_done * q_next_target.gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
+            if cfg.loss == "mse":
+                per = 0.5 * nn.functional.mse_loss(q_sa, y, reduction="none")
+            else:
+                per = nn.functional.huber_loss(q_sa, y, reduction="none", delta=cfg.huber_delta)
+            loss = (w * per).mean()
             if step == 0:
                 tds.append((q_sa - y).detach().abs().numpy())
                 losses.append(float(loss.detach()))

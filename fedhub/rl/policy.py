@@ -2,6 +2,9 @@
 
 Params follow the fedhub convention (docs/internals.md): a flat dict of float32 arrays
 ``l{i}.weight`` [out, in] and ``l{i}.bias`` [out], layers Linear -> ReLU -> ... -> Linear.
+A dueling network (Wang et al. 2016) adds a value head ``v.weight`` [1, h] / ``v.bias`` [1] on
+the last hidden layer, next to the advantage head ``l{L-1}``:
+Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a'). The keys say which kind a network is.
 """
 
 from __future__ import annotations
@@ -13,12 +16,25 @@ import numpy as np
 Params = dict[str, np.ndarray]
 
 
+#: The value-head keys of a dueling network.
+VALUE_HEAD = ("v.weight", "v.bias")
+
+
+def is_dueling(params: Params) -> bool:
+    """Whether the params carry a dueling value head (``v.weight``/``v.bias``)."""
+    return VALUE_HEAD[0] in params
+
+
 def n_layers(params: Params) -> int:
-    """How many Linear layers the params describe (checks the names are l0..l{L})."""
-    n = sum(1 for key in params if key.endswith(".weight"))
+    """How many Linear layers of the l-chain the params describe (checks the names are
+    l0..l{L}, plus the value head of a dueling network)."""
+    n = sum(1 for key in params if key.startswith("l") and key.endswith(".weight"))
     expected = {f"l{i}.{part}" for i in range(n) for part in ("weight", "bias")}
+    if is_dueling(params):
+        expected |= set(VALUE_HEAD)
     if n == 0 or set(params) != expected:
-        raise KeyError(f"params keys {sorted(params)} are not l0..l{n - 1}.weight/.bias")
+        raise KeyError(f"params keys {sorted(params)} are not l0..l{n - 1}.weight/.bias "
+                       f"(+ {'/'.join(VALUE_HEAD)} for a dueling network)")
     return n
 
 
@@ -26,11 +42,14 @@ def q_values(params: Params, obs: np.ndarray) -> np.ndarray:
     """Q(s, ·) for a batch of observations [..., obs_dim] -> float32 [..., n_actions]."""
     h = np.asarray(obs, dtype=np.float32)
     last = n_layers(params) - 1
-    for i in range(last + 1):
+    for i in range(last):
         h = h @ params[f"l{i}.weight"].T + params[f"l{i}.bias"]
-        if i < last:
-            np.maximum(h, 0.0, out=h)
-    return h
+        np.maximum(h, 0.0, out=h)
+    adv = h @ params[f"l{last}.weight"].T + params[f"l{last}.bias"]
+    if not is_dueling(params):
+        return adv
+    value = h @ params["v.weight"].T + params["v.bias"]  # [..., 1]
+    return (value + (adv - adv.mean(axis=-1, keepdims=True))).astype(np.float32, copy=False)
 
 
 def greedy(params: Params, obs: np.ndarray) -> np.ndarray:
@@ -62,3 +81,4 @@ def linear_epsilon(round: int, start: float = 1.0, end: float = 0.05, decay_roun
         return float(end)
     frac = min(max(round / decay_rounds, 0.0), 1.0)
     return float(start + frac * (end - start))
+

@@ -34,12 +34,14 @@ class Sample(NamedTuple):
 
 
 def transition_schema(
-    obs_dim: int, meta: dict[str, Any] | None = None, episode: dict[str, Any] | None = None
+    obs_dim: int, meta: dict[str, Any] | None = None, episode: dict[str, Any] | None = None,
+    n_step: int = 1,
 ) -> Schema:
     """The standard transition schema plus the env's metadata and episode-level columns.
 
     ``meta`` / ``episode`` map column name -> dtype (``envs.META_COLUMNS`` / ``EPISODE_COLUMNS``).
-    ``done`` means *terminated* (the bootstrap is cut), never merely truncated.
+    ``done`` means *terminated* (the bootstrap is cut), never merely truncated. With
+    ``n_step > 1`` the n-step target columns of `fedhub.rl.nstep` are added.
     """
     schema: Schema = {
         "obs": ((obs_dim,), np.float32),
@@ -48,6 +50,10 @@ def transition_schema(
         "next_obs": ((obs_dim,), np.float32),
         "done": ((), np.bool_),
     }
+    if n_step > 1:
+        from fedhub.rl import nstep
+
+        schema.update(nstep.schema_columns(obs_dim))
     for name, dtype in {**(meta or {}), **(episode or {})}.items():
         schema[name] = ((), dtype)
     return schema
