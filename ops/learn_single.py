@@ -28,7 +28,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from fedhub import envs  # noqa: E402
-from fedhub.rl import dqn, policy, replay  # noqa: E402
+from fedhub.rl import dqn, nstep, policy, replay, schedules  # noqa: E402
 from fedhub.rl.fedavg import fedavg  # noqa: E402
 
 
@@ -62,6 +62,14 @@ class SingleConfig:
     """ε after the decay"""
     eps_decay_frac: float = 0.5
     """fraction of the rounds over which ε decays"""
+    eps_schedule: str = "linear"
+    """"linear" or "exponential" (fedhub.rl.schedules)"""
+    lr_schedule: str = "constant"
+    """"constant", "linear" or "cosine" from dqn.lr to lr_end"""
+    lr_end: float = 1e-4
+    """learning rate at the last round when annealed"""
+    env_params: dict = field(default_factory=dict)
+    """env parameter overrides (e.g. {"obs_kinematics": True} for SD-Fire)"""
     warmup: int = 1024
     """transitions collected before the first update"""
     eval_every: int = 50
@@ -81,7 +89,7 @@ def transitions(obs, actions, step) -> dict[str, np.ndarray]:
     a = step.active
     batch = {
         "obs": obs[a], "action": actions[a], "reward": step.reward[a], "next_obs": step.next_obs[a],
-        "done": step.terminated[a],
+        "done": step.terminated[a], "slot": np.flatnonzero(a),
     }
     batch.update({name: step.info[name][a] for name in envs.META_COLUMNS})
     return batch
@@ -91,10 +99,12 @@ def train(cfg: SingleConfig, log=None) -> dict:
     """Run the loop; returns the final evaluation, the random baseline and per-round stats."""
     t0 = time.perf_counter()
     rng = np.random.default_rng([cfg.seed, 7])
-    vec = envs.make_vec(cfg.env, cfg.n_envs, cfg.n_uavs, seed=cfg.seed)
-    schema = replay.transition_schema(vec.obs_dim, envs.META_COLUMNS, envs.EPISODE_COLUMNS)
+    vec = envs.make_vec(cfg.env, cfg.n_envs, cfg.n_uavs, seed=cfg.seed, **cfg.env_params)
+    n = cfg.dqn.n_step
+    schema = replay.transition_schema(vec.obs_dim, envs.META_COLUMNS, envs.EPISODE_COLUMNS, n)
     buf = replay.make_replay(cfg.replay, cfg.capacity, schema, alpha=cfg.alpha, beta=cfg.beta0)
-    theta = dqn.init_params(vec.obs_dim, vec.n_actions, cfg.dqn.hidden, seed=cfg.seed)
+    acc = nstep.NStepAccumulator(n, cfg.dqn.gamma, vec.n_agents) if n > 1 else None
+    theta = dqn.init_params(vec.obs_dim, vec.n_actions, cfg.dqn.hidden, seed=cfg.seed, dueling=cfg.dqn.dueling)
     target = theta
     learner = dqn.BatchedLearner(vec.obs_dim, vec.n_actions, cfg.dqn)
     obs = vec.reset(seed=cfg.seed)
@@ -105,10 +115,10 @@ def train(cfg: SingleConfig, log=None) -> dict:
 
     def evaluate(params):
         return envs.evaluate(cfg.env, policy.greedy_policy(params), cfg.eval_episodes,
-                             seed=10_000 + cfg.seed, n_uavs=1)
+                             seed=10_000 + cfg.seed, n_uavs=1, **cfg.env_params)
 
     for rnd in range(cfg.rounds):
-        eps = policy.linear_epsilon(rnd, cfg.eps_start, cfg.eps_end, decay)
+        eps = schedules.epsilon_at(rnd, cfg.eps_start, cfg.eps_end, decay, cfg.eps_schedule)
         # ---- explore exactly B transitions (more in the warm-up round) -------------------------
         need = cfg.budget if len(buf) else max(cfg.budget, cfg.warmup)
         have = sum(len(x) for x in pending.get("action", []))
@@ -116,14 +126,18 @@ def train(cfg: SingleConfig, log=None) -> dict:
             actions = policy.epsilon_greedy(theta, obs, eps, rng)
             step = vec.step(actions)
             rows = transitions(obs, actions, step)
+            obs = step.obs
+            if acc is not None:  # n-step targets: rows leave n - 1 env steps later, in order
+                rows = acc.push(rows)
+                if rows is None:
+                    continue
             for name, col in rows.items():
                 pending.setdefault(name, []).append(col)
-            have += int(step.active.sum())
-            obs = step.obs
+            have += len(rows["action"])
         table = {name: np.concatenate(cols) for name, cols in pending.items()}
         batch = {name: col[:need] for name, col in table.items()}
         pending = {name: [col[need:]] for name, col in table.items()}
-        buf.add(batch)
+        buf.add({k: v for k, v in batch.items() if k in schema})
         explored += len(batch["action"])
         ended = batch["outcome"] != envs.Outcome.RUNNING
         buf.update_episodes(batch["episode_id"][ended], ep_outcome=batch["outcome"][ended],
@@ -131,7 +145,11 @@ def train(cfg: SingleConfig, log=None) -> dict:
         # ---- K learners from θ, FedAvg -------------------------------------------------------
         buf.set_beta(replay.beta_at(rnd, cfg.rounds, cfg.beta0))
         s = buf.sample(cfg.b, rng, k=cfg.K)
-        res = learner.update(theta, target, s.data, s.weights)
+        data = s.data if n <= 1 else {"obs": s.data["obs"], "action": s.data["action"],
+                                      "reward": s.data["ret_n"], "next_obs": s.data["next_obs_n"],
+                                      "done": s.data["done_n"], "discount": s.data["discount_n"]}
+        lr = schedules.lr_at(rnd, cfg.rounds, cfg.dqn.lr, cfg.lr_end, cfg.lr_schedule)
+        res = learner.update(theta, target, data, s.weights, lr)
         buf.update_priorities(s.indices, res.td_abs)
         theta = fedavg(res.params)
         if (rnd + 1) % cfg.dqn.target_sync_rounds == 0:
@@ -144,7 +162,8 @@ def train(cfg: SingleConfig, log=None) -> dict:
             if log:
                 log(row)
     final = evaluate(theta)
-    random = envs.evaluate(cfg.env, "random", cfg.eval_episodes, seed=10_000 + cfg.seed, n_uavs=1)
+    random = envs.evaluate(cfg.env, "random", cfg.eval_episodes, seed=10_000 + cfg.seed, n_uavs=1,
+                           **cfg.env_params)
     return {
         "env": cfg.env, "replay": cfg.replay, "rounds": cfg.rounds, "explored": explored, "transitions": len(buf),
         "success_rate": final["success_rate"], "random_success_rate": random["success_rate"],
@@ -163,10 +182,21 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-every", type=int, default=50)
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--n-step", type=int, default=1, help="n of n-step returns")
+    p.add_argument("--dueling", action="store_true")
+    p.add_argument("--loss", default="huber", choices=dqn.LOSSES)
+    p.add_argument("--local-steps", type=int, default=4)
+    p.add_argument("--lr-schedule", default="constant", choices=schedules.LR_SCHEDULES)
+    p.add_argument("--eps-schedule", default="linear", choices=schedules.EPS_SCHEDULES)
+    p.add_argument("--obs-kinematics", action="store_true", help="SD-Fire interception features")
     a = p.parse_args(argv)
     cfg = SingleConfig(env=a.env, replay=a.replay, rounds=a.rounds, budget=a.budget, K=a.K, b=a.b,
-                       seed=a.seed, eval_every=a.eval_every)
+                       seed=a.seed, eval_every=a.eval_every, eps_schedule=a.eps_schedule,
+                       lr_schedule=a.lr_schedule,
+                       env_params={"obs_kinematics": True} if a.obs_kinematics else {})
     cfg.dqn.torch_threads = a.threads
+    cfg.dqn.n_step, cfg.dqn.dueling, cfg.dqn.loss = a.n_step, a.dueling, a.loss
+    cfg.dqn.local_steps = a.local_steps
     out = train(cfg, log=lambda row: print(json.dumps(row), flush=True))
     out["config"] = {k: v for k, v in asdict(cfg).items() if k != "dqn"} | {"dqn": asdict(cfg.dqn)}
     out.pop("history")
