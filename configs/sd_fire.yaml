@@ -17,7 +17,9 @@ run:
   checkpoint_every: 25
 env:
   name: sd_fire
-  params: {}                # the env's defaults (docs/envs.md); e.g. {max_steps: 100}
+  params:                   # the env's defaults (docs/envs.md) except:
+    obs_kinematics: true    # issue 15: direction, log-distance, closing speed, speed, target velocity;
+                            # the paper's 13 features cannot resolve the last 50 m (docs/results.md)
 topology:
   clusters: 4
   uavs_per_cluster: 64
@@ -48,7 +50,7 @@ replay:
   beta_final: 1.0
 dqn:
   hidden: [64, 64]          # with [128, 128] and 8 local steps the policy collapsed for 60 rounds
-  lr: 0.001
+  lr: 0.003                 # issue 15: fresh Adam per round moves each weight ~lr per step; 1e-3 was too slow
   gamma: 0.95               # 0.99 (with [128, 128], 8 steps, eps_end 0.2) collapsed in tuning
   optimizer: adam
   grad_clip: 10.0

@@ -1,6 +1,7 @@
 """Reference-policy baselines of the two worlds (issue 3 tuning targets).
 
-Runs the uniform-random and the hazard-blind straight-to-goal heuristic policies on fresh
+Runs every registered reference policy (`envs.baseline_names`: random, the hazard-blind
+straight-to-goal heuristic, SD-Fire's lead pursuit, PD-Chem's plume-aware path) on fresh
 episodes of PD-Chem and SD-Fire and reports, per UAV-episode, the success, hazard-failure,
 out-of-bounds, collision and timeout rates, the mean return and the mean flight energy.
 
@@ -34,15 +35,15 @@ def main() -> int:
     args = ap.parse_args()
     n_ep = 250 if args.quick else args.episodes
     out = {"episodes": n_ep, "n_uavs": args.n_uavs, "seed": args.seed}
-    print(f"{'env':8} {'policy':9} " + " ".join(f"{k.replace('_rate', ''):>15}" for k in KEYS)
+    print(f"{'env':8} {'policy':12} " + " ".join(f"{k.replace('_rate', ''):>15}" for k in KEYS)
           + f" {'return':>8} {'E_fly kJ':>9}")
     for name in envs.ENV_NAMES:
-        for policy in ("random", "heuristic"):
+        for policy in envs.baseline_names(name):
             t0 = time.perf_counter()
             r = envs.evaluate(name, policy, n_ep, seed=args.seed, n_uavs=args.n_uavs)
             r["seconds"] = round(time.perf_counter() - t0, 2)
             out[f"{name}/{policy}"] = r
-            print(f"{name:8} {policy:9} " + " ".join(f"{100 * r[k]:14.1f}%" for k in KEYS)
+            print(f"{name:8} {policy:12} " + " ".join(f"{100 * r[k]:14.1f}%" for k in KEYS)
                   + f" {r['mean_return']:8.2f} {r['energy_fly_j'] / 1e3:9.2f}")
     print(json.dumps(out))
     return 0

@@ -27,6 +27,7 @@ def test_lead_pursuit_beats_full_speed_on_sd_fire_by_slowing_near_the_head():
     lead = envs.evaluate("sd_fire", "lead_pursuit", n_episodes=100, seed=0, n_uavs=2)
     # Execute: the same controller without its approach-speed limit is full-speed lead pursuit
     vec = envs.make_vec("sd_fire", 100, 2, seed=0, auto_reset=False)
+    vec.reset(seed=0)  # the evaluator's episodes: the head velocities the controller reads
     fast = envs.evaluate("sd_fire", lambda o: vec.lead_pursuit_actions(o, approach_speed_mps=20.0),
                          n_episodes=100, seed=0, n_uavs=2)
     # Assert: far above the straight heuristic (43-45 % there); the speed limit is what does it.
@@ -58,26 +59,31 @@ def test_unknown_or_foreign_policy_names_are_rejected():
         envs.evaluate("sd_fire", "greedy", n_episodes=2, seed=0)
 
 
-def test_interception_features_off_is_the_papers_observation_and_on_adds_five():
+def test_interception_features_off_is_the_papers_observation_and_on_adds_nine():
     # Prepare
     old = envs.make_vec("sd_fire", 3, 2, seed=1)
     new = envs.make_vec("sd_fire", 3, 2, seed=1, obs_kinematics=True)
     rng = np.random.default_rng(0)
     o_old, o_new = old.reset(seed=1), new.reset(seed=1)
-    # Execute / Assert: same episodes, the first 13 columns bit for bit, 5 more when on
-    assert old.obs_dim == 13 and new.obs_dim == 18
+    # Execute / Assert: same episodes, the first 13 columns bit for bit, 9 more when on
+    assert old.obs_dim == 13 and new.obs_dim == 22
     for _ in range(30):
         np.testing.assert_array_equal(o_old, o_new[:, :13])
         a = rng.integers(0, old.n_actions, old.n_agents)
         s_old, s_new = old.step(a), new.step(a)
         np.testing.assert_array_equal(s_old.reward, s_new.reward)
         o_old, o_new = s_old.obs, s_new.obs
-    # the extra columns: target velocity relative to the UAV, distance, speed (scaled)
+    # the extra columns: unit vector, log-distance, closing speed, speed, relative target velocity
     p = new.params
     run = new.running
-    rel_v = new.head_velocity() - new.vel
-    np.testing.assert_allclose(o_new[run, 13:16], (rel_v / p.max_speed_mps)[run], rtol=1e-5, atol=1e-6)
-    dist = np.linalg.norm(new.goal - new.pos, axis=1) / p.goal_scale_m
-    np.testing.assert_allclose(o_new[run, 16], dist[run], rtol=1e-5)
-    np.testing.assert_allclose(o_new[run, 17], np.linalg.norm(new.vel, axis=1)[run] / p.max_speed_mps,
-                               rtol=1e-5, atol=1e-6)
+    rel = new.goal - new.pos
+    d = np.linalg.norm(rel, axis=1)
+    unit = rel / d[:, None]
+    tol = {"rtol": 1e-5, "atol": 1e-6}
+    np.testing.assert_allclose(o_new[run, 13:16], unit[run], **tol)
+    np.testing.assert_allclose(o_new[run, 16], (np.log1p(d / p.goal_radius_m)
+                                                / np.log1p(p.goal_scale_m / p.goal_radius_m))[run], **tol)
+    np.testing.assert_allclose(o_new[run, 17], ((new.vel * unit).sum(1) / p.max_speed_mps)[run], **tol)
+    np.testing.assert_allclose(o_new[run, 18], np.linalg.norm(new.vel, axis=1)[run] / p.max_speed_mps, **tol)
+    np.testing.assert_allclose(o_new[run, 19:22], ((new.head_velocity() - new.vel) / p.max_speed_mps)[run],
+                               **tol)

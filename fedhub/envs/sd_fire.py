@@ -18,6 +18,7 @@ import numpy as np
 from fedhub.envs.core import DIRECTIONS, CoreParams, VecUAVEnv, _range, norm_rows, rows_of
 
 BRAKE = len(DIRECTIONS)  # extra action: decelerate against the current velocity
+N_KINEMATICS = 9  # the optional interception features (SDFireParams.obs_kinematics)
 
 
 @dataclass(frozen=True)
@@ -83,9 +84,10 @@ class SDFireParams(CoreParams):
     probit_z50: float = 0.7
     """Z with a 1/2 failure probability per step."""
     obs_kinematics: bool = False
-    """Add 5 interception features to the observation (13 -> 18): the target's velocity relative
-    to the UAV (3, / max_speed_mps), the distance to the target (/ goal_scale_m) and the UAV's
-    speed (/ max_speed_mps). Off: the paper's 13-feature observation, unchanged."""
+    """Add 9 interception features to the observation (13 -> 22): the unit vector to the target
+    (3), the log-scaled distance ln(1 + d / goal_radius) / ln(1 + goal_scale / goal_radius), the
+    closing speed v·u and the speed |v| (/ max_speed_mps), and the target's velocity relative to
+    the UAV (3, / max_speed_mps). Off: the paper's 13-feature observation, unchanged."""
 
 
 def length_to_breadth(midflame_wind_mps: np.ndarray) -> np.ndarray:
@@ -105,7 +107,7 @@ class SDFireVec(VecUAVEnv):
     @property
     def n_extra_obs(self) -> int:
         """Z_heat, plus the 5 interception features when `obs_kinematics` is on."""
-        return 6 if self.params.obs_kinematics else 1
+        return 1 + N_KINEMATICS if self.params.obs_kinematics else 1
 
     def _init_world(self) -> None:
         A = self.n_agents
@@ -252,14 +254,21 @@ class SDFireVec(VecUAVEnv):
         z_heat = self.hazard_from_heat(rows_of(self.heat, idx))[:, None]
         if not self.params.obs_kinematics:
             return z_heat
+        # The resolution an intercept controller needs near the target: the raw target vector
+        # (/ goal_scale_m) is a few hundredths there, so give direction and log-distance.
         p = self.params
         v = rows_of(self.vel, idx)
+        rel = rows_of(self.goal, idx) - rows_of(self.pos, idx)
+        dist = norm_rows(rel)
+        unit = rel / np.maximum(dist, 1e-9)[:, None]
+        log_d = np.log1p(dist / p.goal_radius_m) / np.log1p(p.goal_scale_m / p.goal_radius_m)
+        closing = (v * unit).sum(1)
         rel_v = np.zeros_like(v)
         rel_v[:, :2] = rows_of(self.wind, idx) * rows_of(self.r_head, idx)[:, None]
         rel_v -= v
-        dist = norm_rows(rows_of(self.goal, idx) - rows_of(self.pos, idx))
-        return np.concatenate([z_heat, rel_v / p.max_speed_mps, (dist / p.goal_scale_m)[:, None],
-                               (norm_rows(v) / p.max_speed_mps)[:, None]], axis=1)
+        return np.concatenate([z_heat, unit, log_d[:, None], (closing / p.max_speed_mps)[:, None],
+                               (norm_rows(v) / p.max_speed_mps)[:, None], rel_v / p.max_speed_mps],
+                              axis=1)
 
     def field_slice(self, inst: int, xs: np.ndarray, ys: np.ndarray, z: float, time_s=None) -> np.ndarray:
         """Radiant flux / flame flux on the grid xs x ys at altitude z for instance `inst` (rendering)."""
