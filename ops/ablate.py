@@ -155,7 +155,7 @@ def figure(results: dict[str, list[dict]], path: Path, title: str) -> None:
         m, sd = y.mean(0), (y.std(0, ddof=1) if len(rs) > 1 else np.zeros(n))
         (line,) = ax.plot(x / 1e3, m, label=f"{name} ({len(rs)} seeds)")
         ax.fill_between(x / 1e3, m - sd, m + sd, color=line.get_color(), alpha=0.15)
-        for p, v in rs[0]["baselines"].items():
+        for p in rs[0]["baselines"]:
             base_lines.setdefault(p, []).extend(100 * r["baselines"][p] for r in rs)
     for (p, vals), style in zip(base_lines.items(), ("--", ":", "-."), strict=False):
         ax.axhline(float(np.mean(vals)), color="k", ls=style, lw=1, label=f"{p} (final-eval episodes)")
