@@ -9,8 +9,9 @@
 # Interception stays rare for long (the paper's regime): success rates are low; compare with
 # the random baseline in summary.json. A full run takes minutes on a 2-core machine.
 #   fedhub up configs/sd_fire.yaml [--set protocol.K=32 --set protocol.b=128]
-# Hyper-parameters tuned in issue 7 (docs/results.md, "Tuning"): 300 rounds, 3 seeds, final test
-# success 29.8 ± 9.0 % vs random 0.1 % (the full-speed heuristic: 43 %); ~1.5 min in process mode.
+# Hyper-parameters tuned in issue 7 (docs/results.md, "Tuning"); issue 15 added the interception
+# features and lr 3e-3: 300 rounds, 3 seeds, final test success 69.9 ± 9.0 % vs the full-speed
+# heuristic's 43.1 % on the same episodes (issue 7: 29.8 %), lead pursuit 98 %, random 0.1 %.
 run:
   seed: 0
   rounds: 300

@@ -134,3 +134,32 @@ def test_explorer_delivers_exact_in_order_n_step_rows_across_rounds(env_name):
     np.testing.assert_array_equal(cat["next_obs_n"], want["next_obs_n"])
     # the stream held both kinds of early stop: terminations and time-outs inside the window
     assert cat["done_n"].any() and ((cat["discount_n"] > 0.9**4 + 1e-6) & ~cat["done_n"]).any()
+
+
+def test_the_options_run_through_the_whole_system_in_local_mode(tmp_path):
+    # Prepare: the smoke config on SD-Fire with every new option on
+    from pathlib import Path
+
+    from fedhub import config, run
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = config.load(root / "configs" / "smoke.yaml", [
+        "runtime.mode=local", "env.name=sd_fire", "env.params.obs_kinematics=true", "dqn.n_step=3",
+        "dqn.dueling=true", "dqn.loss=mse", "dqn.lr_schedule=cosine", "explore.eps_schedule=exponential"])
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    # Execute
+    summary = run.train(cfg, run_dir)
+    # Assert: every round ran with the exact budget; the replay log holds n-step targets whose
+    # discounts are powers of γ up to γ³; θ is a dueling network on the 22-feature observation.
+    assert summary["rounds"] == cfg.run.rounds
+    logged = sorted((run_dir / "replay" / "c0").glob("round-*.npz"))
+    with np.load(logged[-1]) as z:
+        assert len(z["tr/action"]) == cfg.protocol.budget
+        g = cfg.dqn.gamma
+        d = z["tr/discount_n"].astype(np.float64)[:, None]
+        assert np.isclose(d, [g, g**2, g**3], rtol=1e-6).any(axis=1).all()
+        assert z["tr/obs"].shape[1] == 22
+    ckpt = run.latest_checkpoint(run_dir)
+    with np.load(ckpt / "global.npz") as z:
+        assert "theta/v.weight" in z.files
