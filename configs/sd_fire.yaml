@@ -10,8 +10,8 @@
 # the random baseline in summary.json. A full run takes minutes on a 2-core machine.
 #   fedhub up configs/sd_fire.yaml [--set protocol.K=32 --set protocol.b=128]
 # Hyper-parameters tuned in issue 7 (docs/results.md, "Tuning"); issue 15 added the interception
-# features and lr 3e-3: 300 rounds, 3 seeds, final test success 69.9 ± 9.0 % vs the full-speed
-# heuristic's 43.1 % on the same episodes (issue 7: 29.8 %), lead pursuit 98 %, random 0.1 %.
+# features and lr 3e-3 annealed to 3e-4: 300 rounds, 3 seeds, final test success 70.2 ± 2.9 % vs
+# the full-speed heuristic's 43.1 % on the same episodes (issue 7: 29.8 %), lead pursuit 98 %.
 run:
   seed: 0
   rounds: 300
@@ -52,6 +52,8 @@ replay:
 dqn:
   hidden: [64, 64]          # with [128, 128] and 8 local steps the policy collapsed for 60 rounds
   lr: 0.003                 # issue 15: fresh Adam per round moves each weight ~lr per step; 1e-3 was too slow
+  lr_schedule: cosine       # issue 15: ... and annealing it to lr_end settles the final policy
+  lr_end: 0.0003            # (seed std of the final success 9.0 -> 2.9 points, docs/results.md)
   gamma: 0.95               # 0.99 (with [128, 128], 8 steps, eps_end 0.2) collapsed in tuning
   optimizer: adam
   grad_clip: 10.0
