@@ -26,7 +26,7 @@ import contextlib
 import numpy as np
 
 from fedhub import rundir
-from fedhub.actors.learner import UPDATE_COLUMNS
+from fedhub.actors.learner import update_data
 from fedhub.actors.messages import (
     ClusterRound,
     Collected,
@@ -59,7 +59,8 @@ class ClusterHead:
         self.K, self.b = p.K, p.b
         meta = {k: np.dtype(v) for k, v in spec["meta"].items()}
         episode = {k: np.dtype(v) for k, v in spec["episode"].items()}
-        self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode)
+        self.n_step = cfg.dqn.n_step
+        self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode, self.n_step)
 
         def make_buffer():
             return replay.make_replay(r.kind, r.capacity, self.schema, alpha=r.alpha, beta=r.beta0,
@@ -154,7 +155,7 @@ class ClusterHead:
 
     def _round(self, msg, theta: dict, target: dict, eps: float, beta: float) -> dict:
         from fedhub import metrics
-        from fedhub.rl import fedavg
+        from fedhub.rl import fedavg, schedules
 
         plan, t = msg.cluster_plan(), msg.round
         self.ledger.clear_round(t, self.cluster)
@@ -190,11 +191,14 @@ class ClusterHead:
             s = self.buffer.sample(self.b, rng, k=self.K)
             indices = s.indices
             bounds = np.cumsum([0, *shares(self.K, min(len(self.learners), self.K))])
+            d = self.cfg.dqn
+            lr = schedules.lr_at(t, self.cfg.run.rounds, d.lr, d.lr_end, d.lr_schedule)
+            cols = update_data(s.data, self.n_step)
             calls = []
             for h, lo, hi in zip(self.learners[:len(bounds) - 1], bounds[:-1], bounds[1:], strict=True):
-                data = {c: s.data[c][lo:hi] for c in UPDATE_COLUMNS}
+                data = {c: v[lo:hi] for c, v in cols.items()}
                 w = s.weights[lo:hi]
-                req = UpdateRequest(theta, target, data, w).to_wire()
+                req = UpdateRequest(theta, target, data, w, lr).to_wire()
                 calls.append(lambda h=h, req=req: h.update.remote(req))
             replies = [LocalUpdates.from_wire(r) for r in self._gather(calls, "learner", t)]
             stacked = {k: np.concatenate([r.params[k] for r in replies]) for k in theta}
@@ -230,7 +234,7 @@ class ClusterHead:
         buffer inserts them at the same priorities."""
         if getattr(self.buffer, "insert_priority", None) != "td":
             return None
-        data = {c: np.asarray(table[c])[None] for c in UPDATE_COLUMNS}
+        data = {c: np.asarray(v)[None] for c, v in update_data(table, self.n_step).items()}
         [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner", t)
         return np.asarray(td, np.float64).reshape(-1)
 
@@ -248,7 +252,7 @@ class ClusterHead:
         draws = metrics.n_pool_draws(self.b, p.diag_samples)
         rng = np.random.default_rng([self.seed, self.cluster, int(round_), _TAG_DIAG])
         s = self.buffer.sample(self.b, rng, k=draws)
-        data = {c: s.data[c] for c in UPDATE_COLUMNS}
+        data = update_data(s.data, self.n_step)
         [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner",
                             int(round_))
         cols = self.buffer.gather(np.arange(n))

@@ -46,7 +46,7 @@ class GlobalServer:
                                    explorer_procs=top.explorer_procs)
         seed = int(np.random.default_rng([self.seed, _TAG_INIT]).integers(2**31))
         self.theta = dqn.init_params(int(spec["obs_dim"]), int(spec["n_actions"]),
-                                     cfg.dqn.hidden, seed)
+                                     cfg.dqn.hidden, seed, dueling=cfg.dqn.dueling)
         self.target = {k: v.copy() for k, v in self.theta.items()}
         self.cluster_heads: list = list(cluster_heads or [])
         self.evals: list[tuple[int, float]] = []  # (round, test success rate)
@@ -72,10 +72,10 @@ class GlobalServer:
     # ---- helpers ---------------------------------------------------------------------------
 
     def epsilon(self, t: int) -> float:
-        from fedhub.rl import policy
+        from fedhub.rl import schedules
 
         e = self.cfg.explore
-        return policy.linear_epsilon(t, e.eps_start, e.eps_end, e.eps_decay_rounds)
+        return schedules.epsilon_at(t, e.eps_start, e.eps_end, e.eps_decay_rounds, e.eps_schedule)
 
     def beta(self, t: int) -> float:
         from fedhub.rl import replay

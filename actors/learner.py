@@ -15,6 +15,18 @@ from fedhub.rl.dqn_config import DQNConfig
 
 #: The columns an update needs; the cluster head sends only these.
 UPDATE_COLUMNS = UpdateRequest.COLUMNS
+#: With n-step returns: the learner's column <- the replay's n-step column (`fedhub.rl.nstep`).
+NSTEP_UPDATE_COLUMNS = {"obs": "obs", "action": "action", "reward": "ret_n", "next_obs": "next_obs_n",
+                        "done": "done_n", "discount": "discount_n"}
+
+
+def update_data(columns: dict, n_step: int) -> dict:
+    """The update's input from sampled replay columns: the 1-step columns, or for n_step > 1
+    the n-step return, bootstrap obs, done and per-transition discount γ^m under the 1-step
+    names (plus ``discount``)."""
+    if int(n_step) <= 1:
+        return {c: columns[c] for c in UPDATE_COLUMNS}
+    return {c: columns[src] for c, src in NSTEP_UPDATE_COLUMNS.items()}
 
 
 class Learner:
@@ -37,9 +49,9 @@ class Learner:
 
     def update(self, request: dict) -> dict:
         """k local updates from an `UpdateRequest` (wire form; data columns [k, b, ...]) as a
-        `LocalUpdates` message: stacked params, |δ| [k, b], loss [k]."""
+        `LocalUpdates` message (at the request's learning rate `lr`; None: the config's): stacked params, |δ| [k, b], loss [k]."""
         req = UpdateRequest.from_wire(request)
-        res = self.learner.update(req.theta, req.target, req.data, req.weights)
+        res = self.learner.update(req.theta, req.target, req.data, req.weights, req.lr)
         self.calls += 1
         return LocalUpdates(res.params, res.td_abs, res.loss).to_wire()
 

@@ -109,6 +109,8 @@ class UpdateRequest(_Message):
     """the k minibatches, COLUMNS each [k, b, ...]"""
     weights: np.ndarray
     """importance-sampling weights, [k, b]"""
+    lr: float | None = None
+    """this round's learning rate (`dqn.lr_schedule`); None: the learner's configured one"""
 
     def __post_init__(self):
         missing = [c for c in self.COLUMNS if c not in self.data]

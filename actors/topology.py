@@ -95,7 +95,8 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
         for i in range(n_exp):
             uid = c * n_exp + i
             row.append(system.spawn(Explorer, name=explorer_name(c, i),
-                                    args=(env_name, env_params, n_envs, uavs_per_env, seed, uid),
+                                    args=(env_name, env_params, n_envs, uavs_per_env, seed, uid,
+                                          cfg.dqn.n_step, cfg.dqn.gamma),
                                     restart=restart, labels={"role": "explorer", "cluster": str(c)},
                                     **placement(system, cfg, c)))
         explorers.append(row)

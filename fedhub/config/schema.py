@@ -216,7 +216,10 @@ class ExploreConfig(Section):
     eps_end: Num = Field(0.2, ge=0.0, le=1.0)
     """ε after eps_decay_rounds (0.2 keeps producing the off-line data refinement learns from)"""
     eps_decay_rounds: int = Field(100, ge=1)
-    """rounds over which ε falls linearly from eps_start to eps_end"""
+    """rounds over which ε falls from eps_start to eps_end"""
+    eps_schedule: Literal["linear", "exponential"] = "linear"
+    """ε over rounds: linear to eps_end at eps_decay_rounds, or exponential (the gap to eps_end
+    shrinks to 1 % at eps_decay_rounds)"""
 
     @model_validator(mode="after")
     def _eps_decays(self) -> ExploreConfig:

@@ -67,6 +67,16 @@ class DQNConfig(BaseModel):
     """Adam's moment decay rates"""
     adam_eps: Real = Field(1e-8, gt=0.0)
     """Adam's denominator ε"""
+    n_step: int = Field(1, strict=True, ge=1, le=32)
+    """n of n-step returns (the explorers compute them; 1: one-step TD)"""
+    dueling: StrictBool = False
+    """dueling heads: Q = V(s) + A(s, a) - mean_a A(s, a) on the last hidden layer"""
+    loss: Literal["huber", "mse"] = "huber"
+    """TD loss: Huber (threshold huber_delta) or mse (½ δ², Huber's quadratic part everywhere)"""
+    lr_schedule: Literal["constant", "linear", "cosine"] = "constant"
+    """learning rate over the run: constant, or annealed from lr to lr_end by the last round"""
+    lr_end: Real = Field(1e-4, gt=0.0, le=1.0)
+    """learning rate at the last round when lr_schedule anneals"""
     local_steps: int = Field(1, strict=True, ge=1, le=1000)
     """gradient steps each learner takes per round, all on its own minibatch of b transitions"""
     target_sync_rounds: int = Field(1, strict=True, ge=1)
