@@ -472,11 +472,7 @@ class ProcessSystem(System):
             _kill(p.pid)
         for p in procs:
             p.join(timeout=5)
-        with self._lock:
-            for r in self._records.values():
-                if r.state in ("alive", "starting", "restarting"):
-                    r.state = "stopped"
-        self._write_table()
+        self._mark_stopped()
         self.client.close()
         client_mod.set_client(None)
         self._pull.close(0)

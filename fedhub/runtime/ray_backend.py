@@ -509,11 +509,7 @@ class RaySystem(System):
                 self.ray.kill(actor, no_restart=True)
             except Exception:
                 pass
-        with self._lock:
-            for r in self._records.values():
-                if r.state in ("alive", "starting", "restarting"):
-                    r.state = "stopped"
-        self._write_table()
+        self._mark_stopped()
         self.client.close()
         if client_mod._client is self.client:
             client_mod.set_client(None)

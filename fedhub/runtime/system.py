@@ -163,6 +163,14 @@ class System:
     def _event(self, kind: str, **fields) -> dict:
         return self.log.event(kind, **fields)
 
+    def _mark_stopped(self) -> None:
+        """On close: every actor that was alive (or on its way) is `stopped` in the table."""
+        with self._lock:
+            for r in self._records.values():
+                if r.state in ("alive", "starting", "restarting"):
+                    r.state = "stopped"
+        self._write_table()
+
     def _write_table(self) -> None:
         self.log.write_table(self.actors())
 
