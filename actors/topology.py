@@ -103,7 +103,16 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
     spec = rt.get(explorers[0][0].spec.remote(), timeout=timeout)
 
     learners: list[list] = []
-    for c in range(n_clusters):
+    if top.learner_pool:
+        # One pool for every cluster; each cluster head spreads its K over all of it, starting at
+        # a different member so the clusters' calls do not queue on the same process first.
+        pool = [system.spawn(Learner, name=f"learner-pool-{i}",
+                             args=(spec["obs_dim"], spec["n_actions"], wire["dqn"]),
+                             restart=restart, labels={"role": "learner", "cluster": "pool"},
+                             **placement(system, cfg, None))
+                for i in range(top.learner_pool)]
+        learners = [pool[c % len(pool):] + pool[:c % len(pool)] for c in range(n_clusters)]
+    for c in range(n_clusters if not top.learner_pool else 0):
         learners.append([
             system.spawn(Learner, name=learner_name(c, i),
                          args=(spec["obs_dim"], spec["n_actions"], wire["dqn"]),

@@ -247,3 +247,21 @@ def test_cluster_head_verifies_the_budget_and_reports_a_shortfall(tmp_path):
     assert res.budget_used == res.buffer_size == B - 1
     assert res.events == [{"kind": "budget_shortfall", "cluster": 0, "round": 0, "explorer": 0,
                            "asked": B, "got": B - 1}]
+
+
+def test_a_shared_learner_pool_gives_the_same_metrics(tmp_path):
+    # A Learner keeps no state between calls: one pool for all clusters must learn exactly what
+    # per-cluster Learner processes learn (only the processes differ).
+    a, b = tmp_path / "per_cluster", tmp_path / "pool"
+    a.mkdir()
+    b.mkdir()
+    run.train(_cfg("run.rounds=3"), a)
+    run.train(_cfg("run.rounds=3", "topology.learner_pool=3"), b)
+    strip = {"t", "round_time_s"}
+
+    def rows(d):
+        return [{k: v for k, v in r.items() if k not in strip} for r in _rows(d, "cluster") + _rows(d, "global")]
+    assert rows(a) == rows(b)
+    names = {r["name"] for r in json.loads((b / "actors.json").read_text())}
+    assert {"learner-pool-0", "learner-pool-1", "learner-pool-2"} <= names
+    assert not any(n.startswith("learner-c") for n in names)

@@ -108,6 +108,10 @@ class TopologyConfig(Section):
     """Explorer processes per cluster; the explorer UAVs are split among them"""
     learner_procs: int = Field(1, ge=1, le=64)
     """Learner processes per cluster; each serves many logical learners (UAVs)"""
+    learner_pool: int = Field(0, ge=0, le=256)
+    """0: learner_procs Learner processes per cluster; N > 0: one pool of N Learner processes
+    shared by all clusters instead (a Learner keeps no state between calls, so any serves any
+    cluster; fewer processes on few cores, the same results)"""
     envs_per_explorer: int = Field(4, ge=1, le=1024)
     """env instances per Explorer process (its explorer UAVs are split evenly)"""
 
@@ -469,13 +473,15 @@ def estimate_memory(cfg: Config, obs_dim: int | None = None, n_actions: int | No
     sizes = [obs_dim, *cfg.dqn.hidden, n_actions]
     n_params = sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:], strict=False))
     pb = 4 * n_params
-    k_per_learner = math.ceil(p.K / t.learner_procs)
+    per_cluster = min(t.learner_pool, p.K) if t.learner_pool else t.learner_procs
+    k_per_learner = math.ceil(p.K / per_cluster)
     widest = max(sizes)
     learner = (6 * k_per_learner * pb                       # θ, grads, Adam m, v, stacked out, target
                + 4 * k_per_learner * p.b * widest * (len(sizes) + 2))   # activations
     head = (3 + p.K) * pb + p.K * p.b * row + p.diag_samples * row
     server = (2 + t.clusters) * pb
-    networks = t.clusters * (head + t.learner_procs * learner) + server
+    n_learners = t.learner_pool or t.clusters * t.learner_procs
+    networks = t.clusters * head + n_learners * learner + server
     # An evaluation steps eval_episodes x eval_uavs UAVs at once (~64 float64 of state each).
     evaluation = p.eval_episodes * p.eval_uavs * (obs_dim + 64) * 8 * 2
     total = t.clusters * replay + networks + evaluation

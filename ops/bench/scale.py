@@ -180,64 +180,26 @@ class PureCompute:
         return sec
 
 
-def build_shared_learners(system, cfg: dict, pool: int):
-    """The topology of `fedhub.actors.topology.build`, except that the Learner processes form
-    one pool of `pool` shared by all clusters (a Learner holds no state across calls, so any
-    Learner can serve any cluster): 16 x 3 + 1 = 49 processes become 16 x 2 + pool + 1."""
-    from fedhub import runtime as rt
-    from fedhub.actors import topology
-    from fedhub.actors.cluster_head import ClusterHead
-    from fedhub.actors.explorer import Explorer
-    from fedhub.actors.global_server import GlobalServer
-    from fedhub.actors.learner import Learner
-
-    top, seed = cfg["topology"], int(cfg["run"]["seed"])
-    per_env = int(top["explorer_uavs"]) // int(top["envs_per_explorer"])
-    explorers = [[system.spawn(Explorer, name=topology.explorer_name(c, 0),
-                               args=(cfg["env"]["name"], dict(cfg["env"]["params"]),
-                                     int(top["envs_per_explorer"]), per_env, seed, c),
-                               labels={"role": "explorer", "cluster": str(c)})]
-                 for c in range(int(top["clusters"]))]
-    spec = rt.get(explorers[0][0].spec.remote(), timeout=600)
-    learners = [system.spawn(Learner, name=f"learner-pool-{i}",
-                             args=(spec["obs_dim"], spec["n_actions"], cfg["dqn"],
-                                   int(cfg["protocol"]["local_steps"]),
-                                   int(cfg["runtime"]["torch_threads"])),
-                             labels={"role": "learner", "cluster": ""}) for i in range(pool)]
-    heads = [system.spawn(ClusterHead, name=f"cluster-head-c{c}", args=(c, cfg, spec, None),
-                          labels={"role": "cluster_head", "cluster": str(c)})
-             for c in range(int(top["clusters"]))]
-    server = system.spawn(GlobalServer, name="global-server", args=(cfg, spec),
-                          labels={"role": "global_server", "cluster": ""})
-    # Cluster c starts its round on pool member c mod pool, so the pool's load is even.
-    rt.get([h.connect.remote(explorers[c], [learners[c % pool]]) for c, h in enumerate(heads)],
-           timeout=600)
-    rt.get(server.connect.remote(heads), timeout=600)
-    return topology.Topology(server, heads, explorers, [learners], spec)
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="1 measured round pair (~70 s)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "scale_1024.yaml"))
     ap.add_argument("--learner-pool", type=int, default=0, metavar="N",
-                    help="N Learner processes shared by all clusters (default 0: the config's "
-                         "per-cluster learners, as `fedhub up` builds them)")
+                    help="N Learner processes shared by all clusters (topology.learner_pool; "
+                         "default 0: the config's per-cluster learners)")
     ap.add_argument("--rounds", type=int, help="measured round pairs (default 1 quick, 6 full)")
     args = ap.parse_args()
     rounds = args.rounds or (1 if args.quick else 6)
     from fedhub import runtime as rt
     from fedhub.actors import topology
 
-    cfg = config.load(args.config, [*OVERRIDES, "runtime.mode=process"])
+    pool = [f"topology.learner_pool={args.learner_pool}"] if args.learner_pool else []
+    cfg = config.load(args.config, [*OVERRIDES, "runtime.mode=process", *pool])
     uavs = cfg.topology.clusters * cfg.topology.uavs_per_cluster
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="fedhub-scale-") as d, \
             run._init_system(Path(d), cfg) as system:
-        if args.learner_pool:
-            topo = build_shared_learners(system, config.to_dict(cfg), args.learner_pool)
-        else:
-            topo = topology.build(system, config.to_dict(cfg), None, timeout=600)
+        topo = topology.build(system, cfg, None, timeout=600)
         startup_s = time.perf_counter() - t_start
         gs = topo.global_server
         rt.get(gs.run_round.remote(0), timeout=600)  # warm-up (torch's first calls, page-ins)
