@@ -1,11 +1,11 @@
 """Two Ray nodes on this machine: cluster 1 placed on the second node by a custom resource, its
-explorer and learner killed there mid-run, and the run still finishes every round with the
-budget exact.
+explorer, learner and cluster head killed there mid-run, and the run still finishes every round
+with the budget exact and nothing lost or counted twice (`fedhub verify`).
 
 The test starts both nodes itself (`ray start --block`, each in its own session) and stops
 only those processes: their process groups and every descendant, by pid (never `ray stop`).
-Only Explorer/Learner actors are killed: cluster heads and the global server are not restarted
-in place on this branch (the driver resumes from a checkpoint instead).
+The cluster head rebuilds its buffer from its experience log when Ray restarts it, as in
+process mode.
 """
 
 import json
@@ -112,9 +112,9 @@ def test_clusters_on_two_nodes_survive_killed_actors_on_the_second(two_nodes, tm
     table: dict[str, dict] = {}
 
     def on_dispatch(t, system, topo):
-        if t == 2:  # round 2 is in flight: kill cluster 1's explorer and a learner by pid
+        if t == 2:  # round 2 is in flight: kill cluster 1's actors on the second node, by pid
             table.update({r["name"]: r for r in system.actors()})
-            for name in ("explorer-c1-0", "learner-c1-0"):
+            for name in ("explorer-c1-0", "learner-c1-0", "cluster-head-c1"):
                 killed[name] = table[name]["pid"]
                 os.kill(table[name]["pid"], signal.SIGKILL)
 
@@ -149,3 +149,7 @@ def test_clusters_on_two_nodes_survive_killed_actors_on_the_second(two_nodes, tm
                        log["tr/slot"].tolist(), strict=True))
         assert len(keys) == cfg.protocol.budget
         assert len(set(r["active_learners"])) == cfg.protocol.K and r["ucr"] is not None
+    from fedhub import verify
+
+    rep = verify.verify(run_dir)
+    assert rep.ok and rep.facts["transitions_duplicated"] == 0, rep.problems
