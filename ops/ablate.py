@@ -68,10 +68,10 @@ def run_trial(cmd: list[str], run_dir: Path) -> tuple[bool, float]:
 
 
 def final_eval_seed(seed: int, t: int) -> int:
-    """The seed of the global server's evaluation at round t (actors/global_server.py)."""
-    from fedhub.actors.global_server import _TAG_EVAL
+    """The seed of the global server's evaluation at round t (`fedhub.metrics.eval_seed`)."""
+    from fedhub import metrics
 
-    return int(np.random.default_rng([int(seed), _TAG_EVAL, int(t)]).integers(2**31))
+    return metrics.eval_seed(seed, t)
 
 
 def read_trial(run_dir: Path) -> dict | None:

@@ -90,7 +90,6 @@ class PureCompute:
 
     def __init__(self, cfg: config.Config):
         from fedhub import envs
-        from fedhub.actors.learner import dqn_config
         from fedhub.rl import dqn, replay
 
         c = config.to_dict(cfg)
@@ -112,9 +111,8 @@ class PureCompute:
                                   "rng": np.random.default_rng(k)})
         vec = self.clusters[0]["vec"]
         self.meta = dict(envs.META_COLUMNS)
-        self.learner = dqn.BatchedLearner(vec.obs_dim, vec.n_actions,
-                                          dqn_config(c["dqn"], int(p["local_steps"]),
-                                                     int(c["runtime"]["torch_threads"])))
+        # The run's DQNConfig, filled from the run config as the Learner actor gets it.
+        self.learner = dqn.BatchedLearner(vec.obs_dim, vec.n_actions, cfg.dqn)
         self.theta = dqn.init_params(vec.obs_dim, vec.n_actions, c["dqn"]["hidden"], seed=0)
         self.target = {k: v.copy() for k, v in self.theta.items()}
         self.bytes: dict[str, int] = {}
