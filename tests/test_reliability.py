@@ -260,17 +260,14 @@ def test_giving_up_ends_the_run_cleanly_naming_the_actor(tmp_path):
 @pytest.mark.parametrize("victim", ["cluster-head-c0", "learner-c1-0"])
 def test_a_round_that_fails_below_the_server_is_rolled_back_and_driven_again(tmp_path, victim):
     # Prepare: no re-sends, so the death fails the call chain up to the server (a cluster head:
-    # the server's call; a learner, frozen so that the cluster head's update call is certainly
-    # pending when the supervisor kills it: the cluster head's call, after it logged its
-    # transitions)
+    # the server's call; a learner: the cluster head's call, after it logged its transitions).
+    # The victim is frozen, not killed, so that the call to it is certainly pending when the
+    # supervisor kills it (a killed actor may be back before the call is sent).
     cfg = config.load(SMOKE, FAST + ["runtime.retry_attempts=0"])
 
     def on_dispatch(t, system, topo):
         if t == 2:
-            if victim.startswith("learner"):
-                os.kill(system.pid(victim), signal.SIGSTOP)
-            else:
-                system.kill(victim)
+            os.kill(system.pid(victim), signal.SIGSTOP)
 
     # Execute
     summary = run.train(cfg, tmp_path, on_dispatch=on_dispatch)
