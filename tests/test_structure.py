@@ -15,9 +15,7 @@ MAX_FUNCTION_LINES = 80
 
 #: Known violations being worked off (line numbers left out): each entry must still be a
 #: violation (a test says so when one is fixed), so the list only shrinks.
-ALLOWED: set[str] = {
-    "tests/test_study.py: uses fedhub.study.sweep._write_result",
-}
+ALLOWED: set[str] = set()
 
 
 def _key(violation: str) -> str:

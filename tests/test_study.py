@@ -9,12 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import stats as sps
 from support import ROOT, SMOKE
 
 from fedhub import cli
 from fedhub.study import advise as advise_mod
 from fedhub.study import report, spec, stats, sweep
-from fedhub.study.results import COLUMNS, summarize
+from fedhub.study.results import COLUMNS, DESIGN, design, summarize
 
 TINY_SET = {"run.rounds": 3, "protocol.eval_every": 3, "protocol.diag_every": 3,
             "replay.log_experience": False}
@@ -72,8 +73,13 @@ def test_sweep_runs_a_2x1_grid_and_resumes(tmp_path, capsys):
     assert rc == 0
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["trial", "protocol.b", "seed", *COLUMNS, "status"]
+    # The grid's axis, then the design columns it does not vary (resolved from the config).
+    assert list(rows[0]) == ["trial", "protocol.b", "protocol.K", "replay.kind", "seed", *COLUMNS,
+                             "status"]
     assert [r["protocol.b"] for r in rows] == ["8", "16"]
+    smoke = spec.trial_config(str(SMOKE), [])
+    assert {(r["protocol.K"], r["replay.kind"]) for r in rows} == {(str(smoke.protocol.K),
+                                                                    smoke.replay.kind)}
     assert all(r["status"] == "ok" and r["rounds"] == "3" and r["env"] == "pd_chem" for r in rows)
     assert all(0.0 < float(r["ucr_mean"]) <= 1.0 and float(r["energy_fly_kj"]) > 0 for r in rows)
     assert all(r["ker_converged"] != "" for r in rows)
@@ -189,20 +195,32 @@ def _noise(K, b, kind, env, rng):
             0.1 + rng.normal(0, 0.03), 1e3 * (1 + rng.normal(0, 0.05)))
 
 
-def _fabricated_sweep(tmp_path: Path, name: str, figures_of, seeds=(0, 1, 2), noise_seed=0) -> Path:
+def _fabricated_sweep(tmp_path: Path, name: str, figures_of, seeds=(0, 1, 2), noise_seed=0,
+                      grid=None, fixed=None, legacy=False) -> Path:
+    """A sweep dir of fabricated trials. `fixed` sets config keys the grid does not vary; each
+    row carries the design columns as `execute_trial` writes them, or (`legacy`) leaves them out
+    as tables written before they existed did, with the trial's config.yaml in its run dir."""
+    from fedhub import config
+
     data = {"name": "fab", "base": [str(ROOT / "configs" / "pd_chem.yaml"),
                                     str(ROOT / "configs" / "sd_fire.yaml")],
-            "grid": GRID, "seeds": list(seeds)}
+            "grid": grid or GRID, "set": dict(fixed or {}), "seeds": list(seeds)}
     s = spec.parse_spec(data, tmp_path / "fab.yaml", validate=False)
     out = tmp_path / name
     rng = np.random.default_rng(noise_seed)
     for t in s.trials():
         env = t.grid["base"]
-        figs = figures_of(t.grid["protocol.K"], t.grid["protocol.b"], t.grid["replay.kind"], env, rng)
+        cfg = spec.trial_config(t.base, t.overrides)
+        figs = figures_of(cfg.protocol.K, cfg.protocol.b, cfg.replay.kind, env, rng)
         row = summarize(_metrics_rows(*figs), 40, env)
         curves = row.pop("_curves")
         row.pop("_final_eval_round")
-        sweep._write_result(out, t, {"status": "ok", "row": row | {"wall_s": 1.0}, "curves": curves})
+        if legacy:
+            (out / "trials" / t.id).mkdir(parents=True)
+            (out / "trials" / t.id / "config.yaml").write_text(config.dump(cfg))
+        else:
+            row |= design(cfg)
+        sweep.write_result(out, t, {"status": "ok", "row": row | {"wall_s": 1.0}, "curves": curves})
     sweep.write_tables(s, out)
     return out
 
@@ -269,6 +287,42 @@ def test_report_contradicts_the_opposite_and_omits_what_the_sweep_lacks(tmp_path
     assert all(f["world"] == "pd_chem" for f in tested + untested)
     assert {f["id"] for f in untested} >= {"ucr_b", "ucr_b_cut", "b_success"}
     assert "per_chem" in {f["id"] for f in tested}
+
+
+@pytest.mark.parametrize("legacy", [False, True], ids=["design-columns", "config-of-each-trial"])
+def test_findings_are_tested_at_a_k_the_grid_does_not_vary(tmp_path, legacy):
+    # Prepare: K fixed by the spec's `set` (the decisive PER sweep's design), b and replay kind
+    # on the grid; rows with the design columns, or an older table without them
+    d = _fabricated_sweep(tmp_path, "fixedk", _paper_like, fixed={"protocol.K": 16},
+                          grid={"protocol.b": [8, 64, 256], "replay.kind": ["per", "uniform"]},
+                          legacy=legacy)
+    # Execute
+    rows = report.load_rows(d)
+    tested, untested = report.findings(rows)
+    # Assert: every row knows its K; PER vs uniform is paired at (K = 16, b) and reproduced
+    assert {r["protocol.K"] for r in rows} == {16} and all(r[k] is not None for r in rows
+                                                            for k in DESIGN)
+    verdicts = {(f["id"], f["world"]): f for f in tested}
+    for key in [("per_chem", "pd_chem"), ("per_fire", "sd_fire"), ("ucr_b", "pd_chem")]:
+        assert verdicts[key]["verdict"] == report.REPRODUCED, verdicts.get(key)
+    assert verdicts[("per_chem", "pd_chem")]["n"] == 9  # 3 b x 3 seeds, paired
+    # What a single K cannot show is said, not tested
+    assert {"ucr_k", "energy_k", "b_success"} <= {f["id"] for f in untested}
+
+
+def test_spearman_p_is_exact_for_few_configurations():
+    # A perfect ranking of 3 configurations happens by chance in 2 of 6 pairings: p = 1/3, and
+    # no 3-point test can reach 5 % (scipy's t approximation says p = 0 there).
+    sp = stats.spearman([1, 2, 3], [0.1, 0.5, 0.9])
+    assert sp["rho"] == 1.0 and sp["p"] == pytest.approx(1 / 3)
+    assert stats.power_spearman(0.9, 3) == 0.0
+    # 5 points: exact p of ρ = 1 is 2 / 120; with one swap ρ = 0.9, p = 2·(1 + 4) / 120
+    assert stats.spearman(range(5), [0, 1, 2, 3, 4])["p"] == pytest.approx(2 / 120)
+    assert stats.spearman(range(5), [0, 2, 1, 3, 4])["p"] == pytest.approx(10 / 120)
+    # Above the exact range the test is scipy's, unchanged
+    x = np.arange(12.0)
+    y = x + np.random.default_rng(0).normal(0, 3, 12)
+    assert stats.spearman(x, y)["p"] == pytest.approx(sps.spearmanr(x, y).pvalue)
 
 
 def test_rho_reproduced_on_a_grid_large_enough_for_its_power():
@@ -390,9 +444,9 @@ def test_rows_are_appended_one_per_trial_and_rebuilt_in_spec_order(tmp_path):
     out = tmp_path / "out"
     t8, t16, t32 = s.trials()
     for t in (t32, t8):
-        sweep._write_result(out, t, {"status": "ok", "row": {"env": "pd_chem", "rounds": 3}})
+        sweep.write_result(out, t, {"status": "ok", "row": {"env": "pd_chem", "rounds": 3}})
     sweep.write_tables(s, out)
-    sweep._write_result(out, t16, {"status": "ok", "row": {"env": "pd_chem", "rounds": 3}})
+    sweep.write_result(out, t16, {"status": "ok", "row": {"env": "pd_chem", "rounds": 3}})
     sweep.append_row(s, out, t16, {"status": "ok", "row": {"env": "pd_chem", "rounds": 3}})
     with open(out / "results.csv") as f:
         assert [r["protocol.b"] for r in csv.DictReader(f)] == ["8", "32", "16"]

@@ -10,6 +10,7 @@ from pydantic import (
     BaseModel,
     Field,
     ValidationInfo,
+    field_validator,
     model_validator,
 )
 
@@ -148,6 +149,10 @@ class ProtocolConfig(Section):
     """b: minibatch size of each active learner"""
     local_steps: int = Field(16, ge=1, le=1000)
     """local gradient steps of each active learner per round (fresh Adam state: 1 step ≈ lr·sign(g))"""
+    minibatches: Literal["round", "step"] = "round"
+    """round: each active learner draws one minibatch of b per round and takes all its local steps
+    on it (the paper's protocol); step: a fresh minibatch of b for every local step (local_steps·b
+    draws per learner and round, as single-agent DQN libraries train)"""
     target_sync: int = Field(10, ge=1)
     """copy the global model to the target network every this many rounds"""
     learn_starts: int = Field(1024, ge=0)
@@ -171,6 +176,13 @@ class ProtocolConfig(Section):
     from `stage_switch_round`) or auto (from the run's test success rate, which it then couples to)"""
     stage_switch_round: int = Field(0, ge=0)
     """stage = schedule: the first round diagnosed as refinement (earlier ones: discovery)"""
+
+    @field_validator("stage_switch_round", mode="before")
+    @classmethod
+    def _unset_switch_round(cls, v):
+        """null, as run dirs written before this field had a default store it (then only legal
+        for a stage other than schedule, where the round is not read), reads as 0."""
+        return 0 if v is None else v
     stage_threshold: Num = Field(0.3, ge=0.0, le=1.0)
     """stage = auto: test success rate at which κ switches from discovery to refinement"""
     stage_window: int = Field(3, ge=1)

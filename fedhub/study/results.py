@@ -18,6 +18,19 @@ COLUMNS = ("env", "rounds", "final_success", "best_success", "random_success",
            "ktc", "ker_converged", "ktc_converged", "energy_fly_kj", "energy_train_kj",
            "energy_comm_kj", "energy_agg_kj", "energy_agg_ch_kj", "energy_agg_server_kj",
            "energy_learn_kj", "wall_s", "cpu_s")
+#: The design of a trial the findings are tested on (the paper's K, b and replay kind): a column
+#: of every results table whatever the grid varies, resolved from the trial's config (a finding
+#: at one fixed K still needs to know that K).
+DESIGN = {"protocol.K": lambda cfg: int(cfg.protocol.K),
+          "protocol.b": lambda cfg: int(cfg.protocol.b),
+          "replay.kind": lambda cfg: str(cfg.replay.kind)}
+
+
+def design(cfg) -> dict:
+    """The DESIGN columns of one trial's (typed) config."""
+    return {key: get(cfg) for key, get in DESIGN.items()}
+
+
 #: The reference controllers flown on the trained policy's last test episodes: the column each
 #: fills. `reference` is the world's strongest hand-written controller (`envs.strongest_baseline`:
 #: plume_aware on PD-Chem, lead_pursuit on SD-Fire), named in `reference_policy`.

@@ -33,6 +33,8 @@ over seeds (so a lack of fit of the regression, which is not noise, does not cou
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -192,22 +194,52 @@ def t_p(est: float, se: float | None, df: int) -> float | None:
     return float(2 * stats.t.sf(abs(est / se), df))
 
 
+#: Up to this many points the Spearman p-value is exact (every permutation of the ranks); the
+#: t approximation scipy uses is far off there (n = 3 with ρ = ±1 gives p = 0, the exact p is 1/3).
+EXACT_SPEARMAN_MAX = 9
+
+
+def _rank_rho(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pearson r of rank rows: a (n,) against each row of b (m, n)."""
+    a = a - a.mean()
+    b = b - b.mean(axis=-1, keepdims=True)
+    return (b @ a) / np.sqrt((a @ a) * (b * b).sum(axis=-1))
+
+
+@functools.lru_cache(maxsize=16)
+def _permutations(n: int) -> np.ndarray:
+    return np.array(list(itertools.permutations(range(n))), dtype=np.int64)
+
+
+def _exact_spearman_p(rx: np.ndarray, ry: np.ndarray, rho: float) -> float:
+    """Two-sided exact p: the share of the n! pairings of the ranks whose |ρ| reaches |rho|."""
+    null = _rank_rho(rx, ry[_permutations(rx.size)])
+    return float(np.mean(np.abs(null) >= abs(rho) - 1e-12))
+
+
 def spearman(x: Sequence[float], y: Sequence[float]) -> dict:
-    """Spearman ρ and its two-sided p (scipy); {"rho": None, ...} if undefined (n < 3, a
-    constant)."""
+    """Spearman ρ and its two-sided p: exact by permutation up to EXACT_SPEARMAN_MAX points
+    (ties kept as average ranks), scipy's t approximation above; {"rho": None, ...} if undefined
+    (n < 3, a constant)."""
     from scipy import stats
 
     x, y = np.asarray(x, float), np.asarray(y, float)
     if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return {"rho": None, "p": None, "n": int(x.size)}
     r = stats.spearmanr(x, y)
-    return {"rho": float(r.statistic), "p": float(r.pvalue), "n": int(x.size)}
+    rho = float(r.statistic)
+    if x.size <= EXACT_SPEARMAN_MAX:
+        p = _exact_spearman_p(stats.rankdata(x), stats.rankdata(y), rho)
+    else:
+        p = float(r.pvalue)
+    return {"rho": rho, "p": p, "n": int(x.size)}
 
 
 def power_spearman(rho: float, n: int, alpha: float = ALPHA, sims: int = N_SIM,
                    seed: int = 0) -> float | None:
-    """Power of the two-sided Spearman test at level `alpha` with `n` points when the population
-    Spearman correlation is `rho`: simulated on bivariate normals with Pearson r = 2 sin(π ρ / 6)."""
+    """Power of the two-sided Spearman test of `spearman` at level `alpha` with `n` points when
+    the population Spearman correlation is `rho`: simulated on bivariate normals with Pearson
+    r = 2 sin(π ρ / 6); each simulated ρ's p as `spearman` computes it (exact for small n)."""
     from scipy import stats
 
     if n < 3:
@@ -221,10 +253,14 @@ def power_spearman(rho: float, n: int, alpha: float = ALPHA, sims: int = N_SIM,
     a -= a.mean(1, keepdims=True)
     b -= b.mean(1, keepdims=True)
     rs = (a * b).sum(1) / np.sqrt((a * a).sum(1) * (b * b).sum(1))
-    # The p of each simulated ρ as scipy computes it (t with n − 2 degrees).
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = rs * np.sqrt((n - 2) / np.clip(1 - rs * rs, 1e-300, None))
-    p = 2 * stats.t.sf(np.abs(t), n - 2)
+    if n <= EXACT_SPEARMAN_MAX:  # no ties in continuous draws: one null distribution serves all
+        base = np.arange(n, dtype=float)
+        null = np.sort(np.abs(_rank_rho(base, base[_permutations(n)])))
+        p = 1.0 - np.searchsorted(null, np.abs(rs) - 1e-12, side="left") / null.size
+    else:  # scipy's t with n − 2 degrees
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = rs * np.sqrt((n - 2) / np.clip(1 - rs * rs, 1e-300, None))
+        p = 2 * stats.t.sf(np.abs(t), n - 2)
     return float(np.mean(p < alpha))
 
 

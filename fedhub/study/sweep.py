@@ -41,14 +41,15 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
-from fedhub.study.results import COLUMNS
+from fedhub.study.results import COLUMNS, DESIGN
 from fedhub.study.spec import Spec, Trial
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def columns(spec: Spec) -> list[str]:
-    return ["trial", *spec.grid_keys, "seed", *COLUMNS, "status"]
+    design = [k for k in DESIGN if k not in spec.grid_keys]
+    return ["trial", *spec.grid_keys, *design, "seed", *COLUMNS, "status"]
 
 
 class TrialTimeout(RuntimeError):
@@ -84,7 +85,7 @@ def execute_trial(base: str, overrides: list[str], run_dir: str,
     resumed = False
     try:
         from fedhub.job import driver as run_mod
-        from fedhub.study.results import reference_success, summarize, trial_rows
+        from fedhub.study.results import design, reference_success, summarize, trial_rows
         from fedhub.study.spec import trial_config
 
         cfg = trial_config(base, overrides)
@@ -107,6 +108,7 @@ def execute_trial(base: str, overrides: list[str], run_dir: str,
         if summary.get("stopped"):
             raise RuntimeError(f"the run stopped after {summary.get('rounds')} rounds")
         row.update(reference_success(cfg, row.pop("_final_eval_round")))
+        row.update(design(cfg))
         row["wall_s"] = float(summary.get("wall_time_s", time.time() - t0))
         row["cpu_s"] = time.process_time() - c0
         return {"status": "ok", "row": row, "curves": curves, "wall_s": time.time() - t0,
@@ -137,7 +139,9 @@ def read_result(out: Path, trial: Trial) -> dict | None:
         return None
 
 
-def _write_result(out: Path, trial: Trial, res: dict) -> None:
+def write_result(out: Path, trial: Trial, res: dict) -> None:
+    """DIR/trials/<id>/result.json, atomically (a crash leaves the old one or none): the trial's
+    result as `execute_trial` returns it, with the trial's identity."""
     p = _result_path(out, trial)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + ".tmp")
@@ -303,7 +307,7 @@ def run_sweep(spec: Spec, out: Path, engine, *, progress: bool = True, echo=prin
         bar.start(trial)
 
     def on_done(trial, res):
-        _write_result(out, trial, res)
+        write_result(out, trial, res)
         stats["ran"] += 1
         if res["status"] != "ok":
             stats["failed"].append((trial.id, res.get("error")))

@@ -9,15 +9,36 @@ from pathlib import Path
 
 import numpy as np
 
-K_KEY, B_KEY, KIND_KEY = "protocol.K", "protocol.b", "replay.kind"
+from fedhub.study.results import DESIGN, design
+
+K_KEY, B_KEY, KIND_KEY = DESIGN
 
 
 def load_rows(sweep_dir: str | Path) -> list[dict]:
+    """The finished trials' rows of `results.jsonl`. A table written before every row carried
+    the DESIGN columns (K, b and replay kind when the grid did not vary them) gets them from each
+    trial's own config, so its findings are tested at the K and b it ran."""
     rows = []
     for line in (Path(sweep_dir) / "results.jsonl").read_text().splitlines():
         if line.strip():
             rows.append(json.loads(line))
-    return [r for r in rows if r.get("status", "ok") == "ok"]
+    rows = [r for r in rows if r.get("status", "ok") == "ok"]
+    for r in rows:
+        if any(r.get(k) is None for k in DESIGN):
+            for k, v in _trial_design(Path(sweep_dir), r.get("trial")).items():
+                r.setdefault(k, v)
+                r[k] = v if r[k] is None else r[k]
+    return rows
+
+
+def _trial_design(sweep_dir: Path, trial: str | None) -> dict:
+    """DESIGN of one trial from its run dir's config; empty when it has none."""
+    from fedhub.journal import rundir
+
+    rd = rundir.RunDir(sweep_dir / "trials" / str(trial))
+    if not trial or not rd.config_path.is_file():
+        return {}
+    return design(rd.config())
 
 
 def finite(x) -> bool:
