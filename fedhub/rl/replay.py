@@ -344,6 +344,19 @@ class SumTree:
         return node - self.n_leaves
 
 
+#: Below this a power is taken in float32 (`power32`); above it float32 would overflow.
+POWER32_MAX = 1e30
+
+
+def power32(x: np.ndarray, e: float) -> np.ndarray:
+    """x**e (x > 0) as float32 exp(e·log x): 4x cheaper than float64 `**` on 16,384 values
+    (SIMD float32 log/exp; docs/benchmarks.md, "PER"), relative error ~1e-7 — the precision of
+    the float32 IS weights, far below what a priority means."""
+    y = np.log(x.astype(np.float32))
+    y *= np.float32(e)
+    return np.exp(y, out=y)
+
+
 class PrioritizedReplay(_Replay):
     """Proportional prioritized replay: P(i) = p_i^α / Σ_j p_j^α with p_i = |δ_i| + ε.
 
@@ -387,8 +400,9 @@ class PrioritizedReplay(_Replay):
             p = np.abs(np.asarray(td_abs, dtype=np.float64)) + self.eps
             if not np.isfinite(p).all():
                 raise ValueError("replay.add: td_abs has non-finite values")
-            self._tree.set(idx, p**self.alpha)
-            self.max_priority = max(self.max_priority, float(p.max()) if p.size else 0.0)
+            p_max = float(p.max()) if p.size else 0.0
+            self._tree.set(idx, self._powered(p, p_max))
+            self.max_priority = max(self.max_priority, p_max)
             return
         if self.insert_priority == "mean":
             # Mean of the stored transitions' p (before α), excluding the slots being overwritten.
@@ -398,6 +412,10 @@ class PrioritizedReplay(_Replay):
         else:
             prio = self.max_priority
         self._tree.set(idx, np.full(idx.shape, prio**self.alpha))
+
+    def _powered(self, p: np.ndarray, p_max: float) -> np.ndarray:
+        """The leaves q = p^α of priorities p (all ≤ p_max): in float32 unless that overflows."""
+        return power32(p, self.alpha) if p_max < POWER32_MAX else p**self.alpha
 
     def probabilities(self) -> np.ndarray:
         """P(i) of every stored slot (float64 [len(self)]), for tests and diagnostics."""
@@ -421,11 +439,11 @@ class PrioritizedReplay(_Replay):
         # every weight in (0, 1] (updates are only scaled down) and gives all K learners the same
         # scale. With P(i) = q_i / Σq (q = p^α) the Σq and N cancel:  w_i = (q_i / q_min)^-β.
         # q_min is a scan of the stored leaves: 0.03 ms at N = 100,000, where keeping a min tree
-        # current costs 0.27 ms per batch of 16,384 updates (docs/benchmarks.md, "PER").
+        # current costs 0.27 ms per batch of 16,384 updates (docs/benchmarks.md, "PER"). The
+        # power is float32's (the weights' own precision).
         q /= tree.leaves()[: self._size].min()
-        q **= -self.beta
         indices = np.ascontiguousarray(leaf.T)
-        return indices, q.T.astype(np.float32, order="C")
+        return indices, np.ascontiguousarray(power32(q, -self.beta).T)
 
     def update_priorities(self, indices, td_abs) -> None:
         """p_i = |δ_i| + ε for the given slots (any shape, e.g. [K, b]); a repeated slot keeps its
@@ -441,8 +459,7 @@ class PrioritizedReplay(_Replay):
             raise ValueError("update_priorities: td_abs has non-finite values")
         if idx.min() < 0 or idx.max() >= self._size:
             raise IndexError(f"update_priorities: indices outside the stored range [0, {self._size})")
-        p **= self.alpha
-        self._tree.set(idx, p)
+        self._tree.set(idx, self._powered(p, p_max))
         self.max_priority = max(self.max_priority, p_max)
 
     def state_dict(self):
