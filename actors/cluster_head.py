@@ -37,6 +37,7 @@ from fedhub.actors.messages import (
 )
 from fedhub.config import Config, section_of
 from fedhub.journal import rundir
+from fedhub.protocol import rules
 from fedhub.protocol.rules import shares
 from fedhub.runtime import emit, gather
 
@@ -92,6 +93,7 @@ class ClusterHead:
         p, r, e = cfg.protocol, cfg.replay, cfg.energy
         self.seed = cfg.run.seed
         self.K, self.b = p.K, p.b
+        self.draws = rules.draws_per_learner(p.b, p.local_steps, p.minibatches)
         meta = {k: np.dtype(v) for k, v in spec["meta"].items()}
         episode = {k: np.dtype(v) for k, v in spec["episode"].items()}
         self.n_step = cfg.dqn.n_step
@@ -251,7 +253,8 @@ class ClusterHead:
         out = self._learn(t, plan, theta, target, beta, events) if learned else {
             "model": None, "ucr": None, "td_loss": None,
             "agg_parts": {"agg_ch": 0.0, "agg_server": 0.0},
-            "indices": np.zeros((0, self.b), np.int64), "td_abs": np.zeros((0, self.b), np.float32)}
+            "indices": np.zeros((0, self.draws), np.int64),
+            "td_abs": np.zeros((0, self.draws), np.float32)}
         agreed = self.store.commit(t, {
             "slots": slots, "indices": out["indices"],
             "td_abs": np.asarray(out["td_abs"], np.float32),
@@ -309,29 +312,35 @@ class ClusterHead:
         learners = list(plan.active_learners)
         self.buffer.set_beta(float(beta))
         rng = np.random.default_rng([self.seed, self.cluster, t, _TAG_SAMPLE])
-        s = self.buffer.sample(self.b, rng, k=self.K)
+        p = self.cfg.protocol
+        per = rules.minibatches_per_update(p.local_steps, p.minibatches)
+        s = self.buffer.sample(self.b, rng, k=self.K * per)
+        # A learner's minibatches side by side: indices, weights and columns [K, per·b, ...].
+        indices, is_weights = (a.reshape(self.K, per * self.b) for a in (s.indices, s.weights))
         bounds = np.cumsum([0, *shares(self.K, min(len(self.learners), self.K))])
         d = self.cfg.dqn
         lr = schedules.lr_at(t, self.cfg.run.rounds, d.lr, d.lr_end, d.lr_schedule)
-        cols = update_data(s.data, self.n_step)
+        cols = {c: v.reshape(self.K, per * self.b, *v.shape[2:])
+                for c, v in update_data(s.data, self.n_step).items()}
         prox_mu = float(self.aggregator.configure_round(t).get("prox_mu", 0.0))
         calls = []
         for h, lo, hi in zip(self.learners[:len(bounds) - 1], bounds[:-1], bounds[1:], strict=True):
             data = {c: v[lo:hi] for c, v in cols.items()}
-            req = UpdateRequest(theta, target, data, s.weights[lo:hi], lr, prox_mu).to_wire()
+            req = UpdateRequest(theta, target, data, is_weights[lo:hi], lr, prox_mu,
+                                batches=per).to_wire()
             calls.append(lambda h=h, req=req: h.update.remote(req))
         replies = [LocalUpdates.from_wire(r) for r in self._gather(calls, "learner", t)]
         stacked = {k: np.concatenate([r.params[k] for r in replies]) for k in theta}
         loss = np.concatenate([r.loss for r in replies])
-        model = self._aggregate(t, theta, stacked, s.indices, learners, events)
+        model = self._aggregate(t, theta, stacked, indices, learners, events)
         # Each logical learner's share of its Learner process's measured compute time.
         seconds = np.concatenate([np.full(hi - lo, r.compute_s / max(1, hi - lo))
                                   for r, lo, hi in zip(replies, bounds[:-1], bounds[1:],
                                                        strict=True)])
         agg_parts = self.learning_energy.add_round(self.ledger, t, self.cluster, learners,
                                                    plan.cluster_head, theta, seconds)
-        return {"model": model, "ucr": float(metrics.ucr(s.indices)),
-                "td_loss": float(np.mean(loss)), "agg_parts": agg_parts, "indices": s.indices,
+        return {"model": model, "ucr": float(metrics.ucr(indices)),
+                "td_loss": float(np.mean(loss)), "agg_parts": agg_parts, "indices": indices,
                 "td_abs": np.concatenate([r.td_abs for r in replies])}
 
     def _aggregate(self, t: int, theta: dict, stacked: dict, indices: np.ndarray,

@@ -50,14 +50,15 @@ class Learner:
         self.calls = 0
 
     def update(self, request: dict) -> dict:
-        """k local updates from an `UpdateRequest` (wire form; data columns [k, b, ...]) as a
-        `LocalUpdates` message (at the request's learning rate `lr`; None: the config's): stacked params, |δ| [k, b], loss [k]."""
+        """k local updates from an `UpdateRequest` (wire form; data columns [k, batches·b, ...])
+        as a `LocalUpdates` message (at the request's learning rate `lr`; None: the config's):
+        stacked params, |δ| [k, batches·b], loss [k]."""
         req = UpdateRequest.from_wire(request)
         # The update's execution time, for E_train (energy.train_model = time): CPU seconds of
         # this process, so time spent waiting for a core on a loaded host is not counted.
         t0 = time.process_time()
         res = self.learner.update(req.theta, req.target, req.data, req.weights, req.lr,
-                                  prox_mu=req.prox_mu)
+                                  prox_mu=req.prox_mu, batches=req.batches)
         spent = time.process_time() - t0
         self.calls += 1
         return LocalUpdates(res.params, res.td_abs, res.loss, float(spent)).to_wire()

@@ -91,18 +91,25 @@ class UpdateRequest(_Message):
     target: dict[str, np.ndarray]
     """the target network's parameters"""
     data: dict[str, np.ndarray]
-    """the k minibatches, COLUMNS each [k, b, ...]"""
+    """each learner's draws, COLUMNS each [k, batches·b, ...]"""
     weights: np.ndarray
-    """importance-sampling weights, [k, b]"""
+    """importance-sampling weights, [k, batches·b]"""
     lr: float | None = None
     """this round's learning rate (`dqn.lr_schedule`); None: the learner's configured one"""
     prox_mu: float = 0.0
     """FedProx's μ: each local loss adds μ/2 ‖w − θ_t‖² (0: plain local updates)"""
+    batches: int = 1
+    """minibatches per learner in `data` (`protocol.minibatches`): 1, every local step on it, or
+    local_steps, step s on the s-th b of the draws"""
 
     def __post_init__(self):
         missing = [c for c in self.COLUMNS if c not in self.data]
         if missing:
             raise MessageError(f"UpdateRequest data lacks columns {missing}")
+        n = np.shape(self.weights)[1] if np.ndim(self.weights) == 2 else None
+        if int(self.batches) < 1 or n is None or n % int(self.batches):
+            raise MessageError(f"UpdateRequest: weights of shape {np.shape(self.weights)} do not "
+                               f"split into {self.batches} minibatches per learner")
 
 
 @dataclass
@@ -112,9 +119,10 @@ class LocalUpdates(_Message):
     params: dict[str, np.ndarray]
     """stacked parameters [k, ...]"""
     td_abs: np.ndarray
-    """|δ| of every sampled transition under θ_t, [k, b]"""
+    """|δ| of every drawn transition under the local model before the step that used it (θ_t
+    for the one minibatch of `protocol.minibatches` = round), [k, batches·b]"""
     loss: np.ndarray
-    """each learner's loss under θ_t, [k]"""
+    """each learner's loss before its step(s), averaged over its minibatches, [k]"""
     compute_s: float = 0.0
     """CPU seconds the Learner process spent on the k updates (E_train by measured time)"""
 

@@ -144,8 +144,9 @@ def test_learner_serves_several_logical_learners_like_the_loop_reference():
 
 @pytest.mark.parametrize("variant", [[], ["protocol.energy_aware_leach=true", "replay.kind=uniform",
                                             "topology.learner_procs=3", "protocol.K=5",
-                                            "energy.train_model=time"]],
-                         ids=["default", "energy_aware_uniform_3procs"])
+                                            "energy.train_model=time"],
+                                     ["protocol.minibatches=step", "protocol.local_steps=3"]],
+                         ids=["default", "energy_aware_uniform_3procs", "minibatch_per_step"])
 def test_local_run_budget_ucr_learners_energy(tmp_path, variant):
     # Prepare
     cfg = _cfg(*variant)
@@ -153,6 +154,8 @@ def test_local_run_budget_ucr_learners_energy(tmp_path, variant):
     summary = driver.train(cfg, tmp_path)
     # Assert
     B, K, b = cfg.protocol.budget, cfg.protocol.K, cfg.protocol.b
+    # Each learner's draws: b, or b for every local step (protocol.minibatches = step)
+    draws = b * (cfg.protocol.local_steps if cfg.protocol.minibatches == "step" else 1)
     clusters = support.rows(tmp_path, "cluster")
     assert summary["rounds"] == cfg.run.rounds
     assert len(clusters) == cfg.run.rounds * cfg.topology.clusters
@@ -162,7 +165,7 @@ def test_local_run_budget_ucr_learners_energy(tmp_path, variant):
         assert row["budget_used"] == B == len(log["slots"]) == len(log["tr/action"])
         assert row["buffer_size"] == min((t + 1) * B, cfg.replay.capacity)
         assert len(set(row["active_learners"])) == K == len(log["active_learners"])
-        assert log["indices"].shape == (K, b)
+        assert log["indices"].shape == log["td_abs"].shape == (K, draws)
         assert 0 < row["ucr"] <= 1 and row["ucr"] == pytest.approx(metrics.ucr(log["indices"]))
         e = row["energy"]
         assert e["total"] == pytest.approx(e["fly"] + e["train"] + e["comm"] + e["agg"])
@@ -244,6 +247,10 @@ def test_update_request_round_trips_and_names_missing_columns():
         UpdateRequest.from_wire({**wire, "data": {c: data[c] for c in UpdateRequest.COLUMNS[:-1]}})
     with pytest.raises(MessageError, match="expected a UpdateRequest"):
         Learner.update(None, {**wire, "msg": "RoundPlan"})
+    # Minibatches per learner must split its draws (4 draws: 1, 2 or 4 minibatches)
+    assert UpdateRequest.from_wire({**wire, "batches": 2}).batches == 2
+    with pytest.raises(MessageError, match="do not split into 3 minibatches"):
+        UpdateRequest.from_wire({**wire, "batches": 3})
 
 
 class ShortExplorer(Explorer):

@@ -169,3 +169,37 @@ def test_config_rejects_unknown_choices():
         dqn.DQNConfig(backend="jax")
     with pytest.raises(ValueError, match="local_steps"):
         dqn.DQNConfig(local_steps=0)
+
+
+@pytest.mark.parametrize("backend", dqn.BACKENDS)
+def test_a_fresh_minibatch_per_local_step_equals_the_loop_and_uses_each_batch(backend):
+    # Prepare: 3 local steps, each learner's 3 minibatches of 8 side by side (minibatches = step)
+    k, b, steps, obs_dim, n_actions = 4, 8, 3, 6, 4
+    cfg = dqn.DQNConfig(hidden=(32,), lr=1e-2, local_steps=steps, backend=backend)
+    theta = dqn.init_params(obs_dim, n_actions, cfg.hidden, seed=1)
+    target = dqn.init_params(obs_dim, n_actions, cfg.hidden, seed=2)
+    data, weights = random_batch(k, steps * b, obs_dim, n_actions, seed=3)
+    learner = dqn.BatchedLearner(obs_dim, n_actions, cfg)
+    # Execute
+    res = learner.update(theta, target, data, weights, batches=steps)
+    loop = dqn.loop_update(theta, target, data, weights, cfg, batches=steps)
+    # Assert: the batched update is the loop's; |δ| covers every draw; the first minibatch's |δ|
+    # is θ's (as `td_abs` scores it), later ones the moved local model's
+    for name in theta:
+        np.testing.assert_allclose(res.params[name], loop.params[name], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(res.td_abs, loop.td_abs, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(res.loss, loop.loss, rtol=1e-5, atol=1e-7)
+    assert res.td_abs.shape == (k, steps * b)
+    under_theta = dqn.td_abs(theta, target, data, cfg.gamma, cfg.double_dqn)
+    np.testing.assert_allclose(res.td_abs[:, :b], under_theta[:, :b], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(res.td_abs[:, b:], under_theta[:, b:], rtol=1e-3)
+    # Negative control: training every step on the first minibatch gives another model
+    first = {c: v[:, :b] for c, v in data.items()}
+    same = learner.update(theta, target, first, weights[:, :b])
+    assert not np.allclose(same.params["l0.weight"], res.params["l0.weight"], rtol=1e-4)
+    # Minibatches that are neither 1 nor local_steps, or do not split the draws, are refused
+    with pytest.raises(ValueError, match="minibatches"):
+        learner.update(theta, target, data, weights, batches=2)
+    odd = {c: v[:, :-1] for c, v in data.items()}
+    with pytest.raises(ValueError, match="do not split"):
+        learner.update(theta, target, odd, weights[:, :-1], batches=steps)

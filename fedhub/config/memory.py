@@ -46,9 +46,10 @@ def estimate_memory(cfg: Config, obs_dim: int | None = None, n_actions: int | No
     per_cluster = min(t.learner_pool, p.K) if t.learner_pool else t.learner_procs
     k_per_learner = rules.max_share(p.K, per_cluster)
     widest = max(sizes)
+    draws = rules.draws_per_learner(p.b, p.local_steps, p.minibatches)  # rows per learner
     learner = (6 * k_per_learner * pb                       # θ, grads, Adam m, v, stacked out, target
-               + 4 * k_per_learner * p.b * widest * (len(sizes) + 2))   # activations
-    head = (3 + p.K) * pb + p.K * p.b * row + p.diag_samples * row
+               + 4 * k_per_learner * draws * widest * (len(sizes) + 2))   # activations
+    head = (3 + p.K) * pb + p.K * draws * row + p.diag_samples * row
     server = (2 + t.clusters) * pb
     n_learners = t.learner_pool or t.clusters * t.learner_procs
     networks = t.clusters * head + n_learners * learner + server

@@ -15,7 +15,8 @@ import math
 
 __all__ = [
     "ShapeError", "check_shape", "shares", "max_share", "explorers_per_process", "uavs_per_env",
-    "rotated", "is_eval_round", "is_diag_round", "is_sync_round",
+    "rotated", "is_eval_round", "is_diag_round", "is_sync_round", "minibatches_per_update",
+    "draws_per_learner",
 ]
 
 
@@ -71,6 +72,19 @@ def check_shape(*, cluster_size: int, explorer_uavs: int, explorer_procs: int = 
     if K is not None and learner_procs is not None and learner_procs > K:
         raise ShapeError("topology.learner_procs", f"got {learner_procs}, must be ≤ protocol.K = "
                          f"{K} (each learner process serves at least one logical learner)")
+
+
+def minibatches_per_update(local_steps: int, minibatches: str) -> int:
+    """Minibatches of b an active learner draws per round: one (`protocol.minibatches` = round,
+    every local step on it) or one per local step (= step)."""
+    if minibatches not in ("round", "step"):
+        raise ShapeError("protocol.minibatches", f"got {minibatches!r}, expected round or step")
+    return int(local_steps) if minibatches == "step" else 1
+
+
+def draws_per_learner(b: int, local_steps: int, minibatches: str) -> int:
+    """Replay draws of one active learner per round: b per minibatch it trains on."""
+    return int(b) * minibatches_per_update(local_steps, minibatches)
 
 
 def rotated(pool: list, cluster: int) -> list:

@@ -240,14 +240,19 @@ class BatchedLearner:
             self._vgrad = vmap(grad_and_value(loss_fn, has_aux=True))
 
     def update(self, theta: Params, target: Params, data: dict[str, np.ndarray], weights: np.ndarray,
-               lr: float | None = None, prox_mu: float = 0.0) -> UpdateResult:
+               lr: float | None = None, prox_mu: float = 0.0, batches: int = 1) -> UpdateResult:
         """K local updates from θ: ``data`` columns [K, b, ...] (obs, action, reward, next_obs,
         done = terminated, and for n-step data the per-transition ``discount``), ``weights``
         [K, b] IS weights, ``lr`` this round's learning rate (None: the config's). Returns
         stacked params [K, ...], |δ| [K, b] and loss [K], both measured under θ before the first
         local step (the standard PER choice: every learner starts from the same θ, so a
         transition drawn by several learners gets the same |δ| from each). ``prox_mu`` > 0 adds
-        FedProx's proximal term μ/2 ‖w_k − θ‖² to every learner's loss (Li et al. 2020)."""
+        FedProx's proximal term μ/2 ‖w_k − θ‖² to every learner's loss (Li et al. 2020).
+
+        ``batches`` = local_steps (`protocol.minibatches` = step): each learner's columns hold
+        local_steps minibatches one after another ([K, local_steps·b, ...]), step s trains on the
+        s-th; |δ| of each is measured under the local model before its step, the loss is their
+        mean."""
         cfg = self.cfg
         for name, params in (("theta", theta), ("target", target)):
             shapes = {key: tuple(v.shape) for key, v in params.items()}
@@ -260,6 +265,7 @@ class BatchedLearner:
                 f"and {tuple(d['weights'].shape)}"
             )
         k = d["obs"].shape[0]
+        part = _minibatch_slicer(d["obs"].shape[1], batches, cfg.local_steps)
         discount = d["discount"] if d["discount"] is not None else torch.full_like(d["reward"], cfg.gamma)
         tgt = {name: _t(target[name]) for name in self.names}
         with torch.no_grad():
@@ -267,8 +273,13 @@ class BatchedLearner:
         plist = [_t(theta[name]).expand(k, *theta[name].shape).clone() for name in self.names]
         anchor = [p.clone() for p in plist] if prox_mu > 0 else None
         opt = _Optimizer(cfg, plist, lr)
-        td0 = loss0 = None
+        full, full_qnt, full_disc = d, q_next_target, discount
+        tds, losses = [], []
         for step in range(cfg.local_steps):
+            if batches > 1:  # this step's own minibatch
+                sl = part(step)
+                d = {c: (v[:, sl] if v is not None else None) for c, v in full.items()}
+                q_next_target, discount = full_qnt[:, sl], full_disc[:, sl]
             if cfg.backend == "vmap":
                 grads_d, (loss, td) = self._vgrad(
                     dict(zip(self.names, plist, strict=True)), d["obs"], d["action"], d["reward"], d["next_obs"],
@@ -301,15 +312,29 @@ class BatchedLearner:
             if anchor is not None:
                 # ∇ of μ/2 ‖w − θ‖² is μ (w − θ); added before clipping, as a loss term would be.
                 grads = [g + prox_mu * (p - a) for g, p, a in zip(grads, plist, anchor, strict=True)]
-            if step == 0:
-                td0, loss0 = td, loss
+            if step == 0 or batches > 1:
+                tds.append(td)
+                losses.append(loss)
             opt.step(plist, grads)
         out = {name: p.detach().numpy() for name, p in zip(self.names, plist, strict=True)}
+        td0, loss0 = torch.cat(tds, dim=1), torch.stack(losses).mean(0)
         return UpdateResult(out, td0.numpy().astype(np.float32), loss0.numpy().astype(np.float32))
 
 
+def _minibatch_slicer(n: int, batches: int, local_steps: int):
+    """step -> the slice of its minibatch in a learner's n draws (`batches` of them)."""
+    batches = int(batches)
+    if batches != 1 and batches != int(local_steps):
+        raise ValueError(f"update: {batches} minibatches per learner, expected 1 or local_steps = "
+                         f"{local_steps}")
+    if n % batches:
+        raise ValueError(f"update: {n} draws per learner do not split into {batches} minibatches")
+    b = n // batches
+    return lambda step: slice(step * b, (step + 1) * b)
+
+
 def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weights: np.ndarray, cfg: DQNConfig,
-                lr: float | None = None, prox_mu: float = 0.0) -> UpdateResult:
+                lr: float | None = None, prox_mu: float = 0.0, batches: int = 1) -> UpdateResult:
     """Reference for `BatchedLearner.update`: K separate nn.Module learners with torch.optim,
     updated one after another. Same inputs, same result up to float rounding; slower."""
     obs_dim, n_actions = theta["l0.weight"].shape[1], theta[f"l{policy.n_layers(theta) - 1}.bias"].shape[0]
@@ -318,6 +343,7 @@ def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weig
         torch.set_num_threads(int(cfg.torch_threads))
     d = _batch_tensors(data, weights)
     k = d["obs"].shape[0]
+    part = _minibatch_slicer(d["obs"].shape[1], batches, cfg.local_steps)
     target_net = QNet(sizes, cfg.dueling)
     target_net.load_state_dict({name: _t(v) for name, v in target.items()})
     theta_t = {name: _t(v) for name, v in theta.items()}
@@ -330,12 +356,14 @@ def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weig
             opt = torch.optim.Adam(net.parameters(), lr=lr, betas=cfg.adam_betas, eps=cfg.adam_eps)
         else:
             opt = torch.optim.SGD(net.parameters(), lr=lr)
-        obs, action, reward = d["obs"][i], d["action"][i], d["reward"][i]
-        next_obs, not_done, w = d["next_obs"][i], d["not_done"][i], d["weights"][i]
-        disc = d["discount"][i] if d["discount"] is not None else cfg.gamma
-        with torch.no_grad():
-            q_next_target = target_net(next_obs)
+        td_i, loss_i = [], []
         for step in range(cfg.local_steps):
+            sl = part(step) if batches > 1 else slice(None)
+            obs, action, reward = d["obs"][i, sl], d["action"][i, sl], d["reward"][i, sl]
+            next_obs, not_done, w = d["next_obs"][i, sl], d["not_done"][i, sl], d["weights"][i, sl]
+            disc = d["discount"][i, sl] if d["discount"] is not None else cfg.gamma
+            with torch.no_grad():
+                q_next_target = target_net(next_obs)
             q_sa = net(obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)
             with torch.no_grad():
                 a_star = (net(next_obs) if cfg.double_dqn else q_next_target).argmax(-1)
@@ -348,14 +376,16 @@ def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weig
             if prox_mu > 0:  # FedProx: μ/2 ‖w − θ_t‖² (zero at the first step)
                 loss = loss + 0.5 * prox_mu * sum(((p - theta_t[name]) ** 2).sum()
                                                   for name, p in net.named_parameters())
-            if step == 0:
-                tds.append((q_sa - y).detach().abs().numpy())
-                losses.append(float(loss.detach()))
+            if step == 0 or batches > 1:
+                td_i.append((q_sa - y).detach().abs().numpy())
+                loss_i.append(float(loss.detach()))
             opt.zero_grad()
             loss.backward()
             if cfg.grad_clip is not None:
                 nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
             opt.step()
+        tds.append(np.concatenate(td_i))
+        losses.append(float(np.mean(loss_i)))
         outs.append({name: p.detach().numpy().copy() for name, p in net.named_parameters()})
     stacked = {name: np.stack([o[name] for o in outs]) for name in outs[0]}
     return UpdateResult(stacked, np.stack(tds).astype(np.float32), np.asarray(losses, dtype=np.float32))

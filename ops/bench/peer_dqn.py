@@ -8,7 +8,9 @@ Three contenders, the same number of environment steps, the same seeds, one run:
   target_update_interval 10, train_freq 256, gradient_steps 128, exploration_fraction 0.16,
   exploration_final_eps 0.04, net_arch [256, 256]; 5e4 steps).
 - **fedhub_peer**: 1 cluster, K = 1, the zoo's values mapped onto the round: budget B =
-  train_freq x n_envs = 256 transitions per round, b = batch_size, local_steps = gradient_steps,
+  train_freq x n_envs = 256 transitions per round, b = batch_size, local_steps = gradient_steps
+  with a fresh minibatch per local step (`protocol.minibatches=step`, as SB3 draws one per
+  gradient step; the paper's protocol trains every local step on one minibatch),
   target sync every round (SB3 syncs every 10 env steps, i.e. the target equals θ at every train
   call), ε linear over 0.16 of the rounds to 0.04, learn_starts = learning_starts, uniform
   replay of 1e5, vanilla (not double) DQN, Huber loss, gradient clip 10, the same network.
@@ -85,7 +87,8 @@ def peer_overrides(steps: int) -> list[str]:
         "topology.clusters=1", "topology.uavs_per_cluster=1", "topology.explorer_uavs=1",
         "topology.explorer_procs=1", "topology.envs_per_explorer=1", "topology.learner_procs=1",
         f"protocol.budget={ZOO['train_freq']}", "protocol.K=1", f"protocol.b={ZOO['batch_size']}",
-        f"protocol.local_steps={ZOO['gradient_steps']}", "protocol.target_sync=1",
+        f"protocol.local_steps={ZOO['gradient_steps']}", "protocol.minibatches=step",
+        "protocol.target_sync=1",
         f"protocol.learn_starts={ZOO['learning_starts']}",
         f"protocol.eval_every={rounds}", "protocol.eval_episodes=1", "protocol.eval_uavs=1",
         "protocol.diag_every=0",
