@@ -1,4 +1,7 @@
-"""GlobalServer: the global model θ, round plans, FedAvg over clusters, evaluation, diagnostics.
+"""GlobalServer: the global model θ, round plans, the global strategy over clusters, commits.
+
+Evaluation and κ's stage live in `fedhub.actors.evaluation`, the run's energy totals in
+`fedhub.protocol.energy.EnergyTotals`; the server calls them.
 
 One round (docs/internals.md, "One training round"): plan every cluster (scheduler),
 broadcast θ_t to the cluster heads (they run in parallel), θ_{t+1} = the global strategy
@@ -19,14 +22,14 @@ import time
 import numpy as np
 
 from fedhub.actors.cluster_head import aggregator
+from fedhub.actors.evaluation import TestEvaluation
 from fedhub.actors.messages import ClusterRound, Diagnosis, RoundPlan, RoundResult
 from fedhub.config import Config, section_of
 from fedhub.journal import rundir
 from fedhub.protocol import rules
-from fedhub.protocol.energy import AGG_PARTS
+from fedhub.protocol.energy import EnergyTotals
 from fedhub.runtime import gather
 
-TERMS = rundir.ENERGY_TERMS
 _TAG_INIT = 0x17
 
 
@@ -53,11 +56,8 @@ class GlobalServer:
         self.target = {k: v.copy() for k, v in self.theta.items()}
         self.aggregator = aggregator(cfg, "global")
         self.cluster_heads: list = list(cluster_heads or [])
-        self.evals: list[tuple[int, float]] = []  # (round, test success rate)
-        self.random_baseline: float | None = None
-        self.references: dict[str, float] | None = None  # success of the reference controllers
-        self.energy_total = dict.fromkeys((*TERMS, "total", *AGG_PARTS), 0.0)
-        self.uav_energy = np.zeros((top.clusters, top.uavs_per_cluster))
+        self.testing = TestEvaluation(cfg)  # test success, reference controllers, κ's stage
+        self.energy = EnergyTotals(top.clusters, top.uavs_per_cluster)
         self.prev_heads: list[int] | None = None
         self.completed = -1  # last completed round
         self.last_result: dict | None = None  # the RoundResult of round `completed`
@@ -91,45 +91,9 @@ class GlobalServer:
         r = self.cfg.replay
         return replay.beta_at(t, self.rounds, r.beta0, r.beta_final)
 
-    def stage(self, t: int | None = None) -> str:
-        """κ's stage for round `t` (`protocol.stage`: fixed, a schedule, or auto: discovery until
-        the rolling test success rate of the last `stage_window` evaluations reaches
-        `stage_threshold`, refinement from then on)."""
-        from fedhub.protocol import metrics
-
-        p = self.cfg.protocol
-        return metrics.stage_at(p.stage, -1 if t is None else t, [sr for _, sr in self.evals],
-                                threshold=p.stage_threshold, window=p.stage_window,
-                                switch_round=p.stage_switch_round)
-
-    def _evaluate(self, policy_fn, seed: int) -> dict:
-        from fedhub import envs
-
-        p, env = self.cfg.protocol, self.cfg.env
-        return envs.evaluate(env.name, policy_fn, p.eval_episodes, int(seed), p.eval_uavs,
-                             world=env.world_options(), **env.params)
-
-    def baseline(self) -> float:
-        """The random policy's test success rate, measured once by the same evaluator; the
-        world's other reference controllers (`envs.baseline_names`: the hazard-blind heuristic,
-        the stronger hand-written one) are measured with it on the same episodes (`references`)."""
-        from fedhub import envs
-        from fedhub.protocol import metrics
-
-        if self.random_baseline is None or self.references is None:
-            seed = metrics.baseline_seed(self.seed)
-            self.references = {name: float(self._evaluate(name, seed)["success_rate"])
-                               for name in envs.baseline_names(self.cfg.env.name)}
-            if self.random_baseline is None:  # a restored one stays as it was (the same value)
-                self.random_baseline = self.references["random"]
-        return self.random_baseline
-
     def evaluate(self, t: int) -> dict:
-        """Greedy global policy on fresh seeds (never used in training)."""
-        from fedhub.protocol import metrics
-        from fedhub.rl import policy
-
-        return self._evaluate(policy.greedy_policy(self.theta), metrics.eval_seed(self.seed, t))
+        """Greedy global policy on round t's fresh seeds (never used in training)."""
+        return self.testing.evaluate(t, self.theta)
 
     # ---- one round ---------------------------------------------------------------------------
 
@@ -159,13 +123,9 @@ class GlobalServer:
     def _round(self, t: int) -> dict:
         t0 = time.perf_counter()
         cfg, p = self.cfg, self.cfg.protocol
-        baseline = self.baseline()
-        residual = None
-        if self.scheduler.energy_aware:
-            # Residual energy relative to the least-used member of each cluster: a UAV that has
-            # spent a full battery more than it is treated as empty.
-            spent = self.uav_energy - self.uav_energy.min(axis=1, keepdims=True)
-            residual = np.maximum(float(self.spec["battery_j"]) - spent, 0.0)
+        baseline = self.testing.baseline()
+        residual = (self.energy.residual(float(self.spec["battery_j"]))
+                    if self.scheduler.energy_aware else None)
         plans = self.scheduler.plan(t, residual_energy=residual)
         eps, beta = self.epsilon(t), self.beta(t)
         theta, target = self.theta, self.target
@@ -184,8 +144,7 @@ class GlobalServer:
                                    "to_uav": new})
         self.prev_heads = heads
         for res in results:
-            e = np.asarray(res.uav_energy, np.float64)
-            self.uav_energy[res.cluster, : e.size] += e
+            self.energy.add(res.cluster, res.energy, res.uav_energy)
             events.extend(res.events)
             events.extend({"kind": "call_retried", **r} for r in res.retries)
         learned = [res for res in results if res.model is not None]
@@ -195,41 +154,32 @@ class GlobalServer:
         if rules.is_sync_round(t, p.target_sync):
             self.target = {k: v.copy() for k, v in self.theta.items()}
         now = time.time()
-        cluster_rows = []
-        for pl, res in zip(plans, results, strict=True):
-            e = res.energy
-            for k in (*TERMS, "total", *AGG_PARTS):
-                self.energy_total[k] = self.energy_total.get(k, 0.0) + float(e.get(k, 0.0))
-            cluster_rows.append(rundir.ClusterRow(
-                round=t, cluster=res.cluster, cluster_head=res.cluster_head, K=p.K, b=p.b,
-                budget=res.budget, budget_used=res.budget_used, buffer_size=res.buffer_size,
-                ucr=res.ucr, td_loss=res.td_loss, energy=rundir.energy(e), t=now,
-                active_learners=list(res.active_learners), explorers=list(pl.explorers)).to_row())
+        cluster_rows = [res.row(K=p.K, b=p.b, explorers=pl.explorers, t=now)
+                        for pl, res in zip(plans, results, strict=True)]
         self.completed = t
         success = None
         if self.aggregator.strategy.evaluate(t, rules.is_eval_round(t, p.eval_every, self.rounds)):
-            success = float(self.evaluate(t)["success_rate"])
-            self.evals.append((t, success))
-        diags = []
-        ker = ktc = None
-        if rules.is_diag_round(t, p.diag_every, self.rounds) and models:
-            stage = self.stage(t)
-            theta, target = self.theta, self.target
-            dcalls = [(lambda h=h: h.diagnose.remote(t, theta, target, stage)) for h in self.cluster_heads]
-            diags = [Diagnosis.from_wire(x) for x in gather(dcalls, timeout, attempts)]
-            kers = [x.ker for x in diags if x.ker is not None and np.isfinite(x.ker)]
-            ktcs = [x.ktc for x in diags if x.ktc is not None and np.isfinite(x.ktc)]
-            ker = float(np.mean(kers)) if kers else None
-            ktc = float(np.mean(ktcs)) if ktcs else None
+            success = self.testing.test(t, self.theta)
+        diags = self._diagnose(t) if rules.is_diag_round(t, p.diag_every, self.rounds) and models else []
+        kers = [x.ker for x in diags if x.ker is not None and np.isfinite(x.ker)]
+        ktcs = [x.ktc for x in diags if x.ktc is not None and np.isfinite(x.ktc)]
         glob = rundir.GlobalRow(
             round=t, rounds_total=self.rounds, round_time_s=time.perf_counter() - t0,
-            success_rate=success, random_baseline=baseline, references=self.references, ker=ker,
-            ktc=ktc, stage=self.stage(t), epsilon=eps, energy_total=rundir.energy(self.energy_total),
-            t=time.time()).to_row()
+            success_rate=success, random_baseline=baseline, references=self.testing.references,
+            ker=float(np.mean(kers)) if kers else None, ktc=float(np.mean(ktcs)) if ktcs else None,
+            stage=self.testing.stage(t), epsilon=eps,
+            energy_total=rundir.energy(self.energy.terms), t=time.time()).to_row()
         result = RoundResult(cluster_rows, glob, events, [x.row() for x in diags]).to_wire()
         self.last_result = rundir.finite(result)
         self._commit()
         return self.last_result
+
+    def _diagnose(self, t: int) -> list[Diagnosis]:
+        """KER/KTC of every cluster under θ_{t+1} at round t's stage."""
+        stage, theta, target = self.testing.stage(t), self.theta, self.target
+        rt = self.cfg.runtime
+        calls = [(lambda h=h: h.diagnose.remote(t, theta, target, stage)) for h in self.cluster_heads]
+        return [Diagnosis.from_wire(x) for x in gather(calls, rt.call_timeout_s, rt.retry_attempts)]
 
     def _commit(self) -> None:
         """The round's commit, a new generation of state/ made current by one rename: a restart
@@ -268,10 +218,8 @@ class GlobalServer:
     def state_dict(self) -> dict:
         """The server's state besides θ and the target, as JSON-ready data."""
         sched = self.scheduler.state_dict()
-        return {"completed": self.completed, "evals": self.evals,
-                "random_baseline": self.random_baseline, "references": self.references,
-                "energy_total": self.energy_total,
-                "prev_heads": self.prev_heads, "uav_energy": self.uav_energy.tolist(),
+        return {"completed": self.completed, **self.testing.state_dict(),
+                **self.energy.state_dict(), "prev_heads": self.prev_heads,
                 "scheduler": {**sched, "cluster_heads": np.asarray(sched["cluster_heads"]).tolist()},
                 "last_result": self.last_result}
 
@@ -308,12 +256,9 @@ class GlobalServer:
         state = copy.deepcopy(state)
         self.theta, self.target = theta, target
         self.completed = int(state["completed"])
-        self.evals = [(int(r), float(s)) for r, s in state["evals"]]
-        self.random_baseline = state["random_baseline"]
-        self.references = state.get("references")  # older states: measured again, once
-        self.energy_total = {k: float(v) for k, v in state["energy_total"].items()}
+        self.testing.load_state_dict(state)
+        self.energy.load_state_dict(state)
         self.prev_heads = state["prev_heads"]
-        self.uav_energy = np.asarray(state["uav_energy"], dtype=np.float64)
         sched = dict(state["scheduler"])
         sched["cluster_heads"] = np.asarray(sched["cluster_heads"], dtype=np.int64)
         self.scheduler.load_state_dict(sched)

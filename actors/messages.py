@@ -151,6 +151,18 @@ class ClusterRound(_Message):
     events: list[dict] = field(default_factory=list)
     retries: list[dict] = field(default_factory=list)
 
+    def row(self, *, K: int, b: int, explorers: list[int], t: float) -> dict[str, Any]:
+        """The `metrics.jsonl` cluster row of this round (`fedhub.journal.rundir.ClusterRow`;
+        the plan's K, b and explorers, written at time t)."""
+        from fedhub.journal import rundir
+
+        return rundir.ClusterRow(
+            round=self.round, cluster=self.cluster, cluster_head=self.cluster_head, K=int(K),
+            b=int(b), budget=self.budget, budget_used=self.budget_used,
+            buffer_size=self.buffer_size, ucr=self.ucr, td_loss=self.td_loss,
+            energy=rundir.energy(self.energy), t=t, active_learners=list(self.active_learners),
+            explorers=list(explorers)).to_row()
+
 
 @dataclass
 class Diagnosis(DiagnosticsRow, _Message):

@@ -210,13 +210,13 @@ def test_checkpoint_round_trips_the_global_model(tmp_path):
     spec = Explorer("pd_chem", {}, 1, 1, 0, 0).spec()
     a = GlobalServer(cfgd, spec)
     a.theta = {k: v + 1 for k, v in a.theta.items()}
-    a.evals, a.completed = [(2, 0.5)], 2
+    a.testing.evals, a.completed = [(2, 0.5)], 2
     a._save(str(tmp_path))
     b = GlobalServer(cfgd, spec)
     assert b._restore(str(tmp_path)) == 2
     for k in a.theta:
         np.testing.assert_array_equal(a.theta[k], b.theta[k])
-    assert b.evals == [(2, 0.5)]
+    assert b.testing.evals == [(2, 0.5)]
 
 
 def test_messages_are_versioned_and_checked():
@@ -305,3 +305,25 @@ def test_a_shared_learner_pool_gives_the_same_metrics(tmp_path):
     names = {r["name"] for r in json.loads((b / "actors.json").read_text())}
     assert {"learner-pool-0", "learner-pool-1", "learner-pool-2"} <= names
     assert not any(n.startswith("learner-c") for n in names)
+
+
+def test_server_energy_totals_and_test_evaluation_round_trip_their_state():
+    from fedhub.actors.evaluation import TestEvaluation
+    from fedhub.protocol.energy import EnergyTotals
+
+    # Prepare: two clusters' rounds; an evaluation history
+    e = EnergyTotals(2, 3)
+    e.add(0, {"fly": 5.0, "train": 1.0, "total": 6.0}, [1.0, 2.0, 3.0])
+    e.add(1, {"fly": 1.0, "total": 1.0, "agg_ch": 0.5}, [4.0])
+    ev = TestEvaluation(_cfg())
+    ev.evals, ev.random_baseline = [(9, 0.25)], 0.0
+    # Execute
+    e2, ev2 = EnergyTotals(2, 3), TestEvaluation(_cfg())
+    e2.load_state_dict(json.loads(json.dumps(e.state_dict())))
+    ev2.load_state_dict(json.loads(json.dumps(ev.state_dict())))
+    # Assert: totals per term, per UAV, the battery left relative to the least-used member
+    assert e2.terms["fly"] == 6.0 and e2.terms["total"] == 7.0 and e2.terms["agg_ch"] == 0.5
+    np.testing.assert_array_equal(e2.per_uav, [[1.0, 2.0, 3.0], [4.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(e2.residual(3.0), [[3.0, 2.0, 1.0], [0.0, 3.0, 3.0]])
+    assert ev2.evals == [(9, 0.25)] and ev2.random_baseline == 0.0 and ev2.references is None
+    assert ev2.stage(10) == ev.stage(10)

@@ -22,13 +22,14 @@ every parameter with unit, default and source.
 
 The package's modules: `profiles` (compute and radio profiles, loading them), `terms` (the
 energy of training, communication and aggregation), `ledger` (`EnergyLedger`,
-`LearningEnergy`). Import every name from `fedhub.protocol.energy`.
+`LearningEnergy`, the run's `EnergyTotals`). Import every name from `fedhub.protocol.energy`.
 """
 
 from __future__ import annotations
 
 from fedhub.protocol.energy.ledger import (
     EnergyLedger,
+    EnergyTotals,
     LearningEnergy,
 )
 from fedhub.protocol.energy.profiles import (
@@ -63,6 +64,7 @@ __all__ = [
     "TRAIN_FLOPS_PER_PARAM_SAMPLE",
     "ComputeProfile",
     "EnergyLedger",
+    "EnergyTotals",
     "LearningEnergy",
     "EnergyProfileError",
     "FirstOrderRadio",

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from fedhub.protocol.energy.terms import (
+    AGG_PARTS,
     TERMS,
     TRAIN_MODELS,
     agg_energy,
@@ -230,3 +231,38 @@ class LearningEnergy:
         }
         ledger.add(t, cluster, [int(ch)], "agg", parts["agg_ch"] + parts["agg_server"])
         return parts
+
+
+# ---------------------------------------------------------------------------- run totals
+
+
+class EnergyTotals:
+    """The run's running energy as the global server keeps it: joules per term (`TERMS`, their
+    total and the two aggregation links `AGG_PARTS`) summed over clusters and rounds, and joules
+    per UAV (what energy-aware LEACH reads as spent battery)."""
+
+    KEYS = (*TERMS, "total", *AGG_PARTS)
+
+    def __init__(self, clusters: int, uavs_per_cluster: int):
+        self.terms: dict[str, float] = dict.fromkeys(self.KEYS, 0.0)
+        self.per_uav = np.zeros((int(clusters), int(uavs_per_cluster)))
+
+    def add(self, cluster: int, terms: dict, uav_energy) -> None:
+        """One cluster's round: its {term: J} and its joules per UAV."""
+        for k in self.KEYS:
+            self.terms[k] = self.terms.get(k, 0.0) + float(terms.get(k, 0.0))
+        e = np.asarray(uav_energy, np.float64)
+        self.per_uav[int(cluster), : e.size] += e
+
+    def residual(self, battery_j: float) -> np.ndarray:
+        """Each UAV's battery left, relative to the least-used member of its cluster: a UAV that
+        has spent a full battery more than it counts as empty."""
+        spent = self.per_uav - self.per_uav.min(axis=1, keepdims=True)
+        return np.maximum(float(battery_j) - spent, 0.0)
+
+    def state_dict(self) -> dict:
+        return {"energy_total": dict(self.terms), "uav_energy": self.per_uav.tolist()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.terms = {k: float(v) for k, v in state["energy_total"].items()}
+        self.per_uav = np.asarray(state["uav_energy"], dtype=np.float64)
