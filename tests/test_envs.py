@@ -428,3 +428,46 @@ def test_flight_profile_file_is_parsed_once_per_version_of_the_file(tmp_path, mo
     assert len(parses) == 2
     assert first.weight_n == again.weight_n == 20.0
     assert edited.weight_n == 35.0
+
+
+@pytest.mark.parametrize("world", ["pd_chem", "sd_fire"])
+def test_evaluating_only_the_running_uavs_changes_nothing(world):
+    from fedhub.rl import dqn, policy
+
+    # Prepare: a Q-network's greedy policy (row-wise) and the same function without the mark
+    vec = envs.make_vec(world, 1, 1, 0)
+    theta = dqn.init_params(vec.obs_dim, vec.n_actions, (32,), seed=3)
+    rowwise = policy.greedy_policy(theta)
+    calls = []
+
+    def every_row(obs):
+        calls.append(len(obs))
+        return policy.greedy(theta, obs)
+    # Execute
+    a = envs.evaluate(world, rowwise, 6, 11, 4)
+    b = envs.evaluate(world, every_row, 6, 11, 4)
+    # Assert: the same outcomes and returns; the unmarked policy was asked for all 24 UAVs
+    assert rowwise.rowwise and not hasattr(every_row, "rowwise")
+    assert a == b and set(calls) == {24}
+
+
+def test_reference_controllers_are_flown_once_per_arguments(monkeypatch):
+    # Prepare: count the episodes actually flown
+    flown = []
+    real = envs._fly
+    monkeypatch.setattr(envs, "_fly", lambda *a: flown.append(a[:5]) or real(*a))
+    monkeypatch.setattr(envs, "_REFERENCE_MEMO", type(envs._REFERENCE_MEMO)())
+    # Execute
+    first = envs.evaluate("pd_chem", "heuristic", 4, 5, 2)
+    again = envs.evaluate("pd_chem", "heuristic", 4, 5, 2)
+    other_seed = envs.evaluate("pd_chem", "heuristic", 4, 6, 2)
+    other_params = envs.evaluate("pd_chem", "heuristic", 4, 5, 2, failure_penalty=50.0)
+    again["success_rate"] = -1.0  # a caller's change does not reach the memo
+    # Assert: one flight per distinct arguments, the same answer from the memo
+    assert len(flown) == 3 and envs.evaluate("pd_chem", "heuristic", 4, 5, 2) == first
+    assert first == real("pd_chem", "heuristic", 4, 5, 2, None, {})
+    assert other_seed["n_uav_episodes"] == other_params["n_uav_episodes"] == 8
+    # A callable policy is never kept (θ changes between calls)
+    envs.evaluate("pd_chem", lambda obs: np.zeros(len(obs), np.int64), 4, 5, 2)
+    envs.evaluate("pd_chem", lambda obs: np.zeros(len(obs), np.int64), 4, 5, 2)
+    assert len(flown) == 5

@@ -10,6 +10,8 @@ See docs/internals.md for the contract, docs/envs.md for the worlds, docs/worlds
 
 from __future__ import annotations
 
+import json
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -204,14 +206,49 @@ def evaluate(name: str, policy, n_episodes: int, seed: int, n_uavs: int = 1,
     (SD-Fire), "plume_aware" (PD-Chem). Rates are over UAV-episodes; the same (name, n_episodes,
     seed, n_uavs, overrides) give the same episodes whatever the policy. A third-party world
     (`world`: its success/energy options) is flown by its adapter: outcomes per its success rule.
+
+    A reference controller (`policy` a name) on a built-in world is a function of the arguments
+    alone, so its result is kept for the process (`REFERENCE_MEMO_SIZE` results, least recently
+    used dropped): the trials of a sweep worker fly each seed's references once, not per trial.
     """
+    key = None
+    if isinstance(policy, str) and is_builtin(name):
+        key = json.dumps([name, policy, int(n_episodes), int(seed), int(n_uavs), world, overrides],
+                         sort_keys=True, default=str)
+        if key in _REFERENCE_MEMO:
+            _REFERENCE_MEMO.move_to_end(key)
+            return dict(_REFERENCE_MEMO[key])
+    out = _fly(name, policy, n_episodes, seed, n_uavs, world, overrides)
+    if key is not None:
+        _REFERENCE_MEMO[key] = dict(out)
+        while len(_REFERENCE_MEMO) > REFERENCE_MEMO_SIZE:
+            _REFERENCE_MEMO.popitem(last=False)
+    return out
+
+
+#: Reference-controller evaluations kept per process (`evaluate`).
+REFERENCE_MEMO_SIZE = 256
+_REFERENCE_MEMO: OrderedDict[str, dict] = OrderedDict()
+
+
+def _fly(name: str, policy, n_episodes: int, seed: int, n_uavs: int, world, overrides) -> dict:
+    """`evaluate`'s episodes, flown."""
     vec = make_vec(name, n_episodes, n_uavs, seed, auto_reset=False, world=world, **overrides)
     obs = vec.reset(seed=seed)
     act = baseline_policy(vec, policy, seed) if isinstance(policy, str) else policy
     ret = np.zeros(vec.n_agents)
     e_fly = np.zeros(vec.n_agents)
+    # A row-wise policy (each UAV's action from its own observation alone, e.g. a Q-network's
+    # greedy one: `rowwise = True`) is asked only for the UAVs still flying.
+    rowwise = bool(getattr(act, "rowwise", False))
     while vec.running.any():
-        res = vec.step(act(obs))
+        if rowwise:
+            running = vec.running
+            actions = np.zeros(vec.n_agents, np.int64)
+            actions[running] = act(obs[running])
+        else:
+            actions = act(obs)
+        res = vec.step(actions)
         obs = res.obs
         ret += res.reward
         e_fly += res.info["energy_fly"]

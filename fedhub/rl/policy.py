@@ -71,8 +71,15 @@ def epsilon_greedy(params: Params, obs: np.ndarray, eps, rng: np.random.Generato
 
 
 def greedy_policy(params: Params) -> Callable[[np.ndarray], np.ndarray]:
-    """A callable ``obs -> actions`` for evaluation (e.g. `fedhub.envs.evaluate`)."""
-    return lambda obs: greedy(params, obs)
+    """A callable ``obs -> actions`` for evaluation (e.g. `fedhub.envs.evaluate`). Row-wise (its
+    `rowwise` attribute): each row's action depends on that row alone, so an evaluator may ask
+    for the rows still running only."""
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return greedy(params, obs)
+
+    act.rowwise = True
+    return act
 
 
 def linear_epsilon(round: int, start: float = 1.0, end: float = 0.05, decay_rounds: int = 100) -> float:
