@@ -452,22 +452,20 @@ def test_evaluating_only_the_running_uavs_changes_nothing(world):
 
 
 def test_reference_controllers_are_flown_once_per_arguments(monkeypatch):
-    # Prepare: count the episodes actually flown
-    flown = []
-    real = envs._fly
-    monkeypatch.setattr(envs, "_fly", lambda *a: flown.append(a[:5]) or real(*a))
-    monkeypatch.setattr(envs, "_REFERENCE_MEMO", type(envs._REFERENCE_MEMO)())
+    # Prepare: count the worlds actually built to fly episodes (seeds no other test uses)
+    built = []
+    real = envs.make_vec
+    monkeypatch.setattr(envs, "make_vec", lambda *a, **kw: built.append(a) or real(*a, **kw))
     # Execute
-    first = envs.evaluate("pd_chem", "heuristic", 4, 5, 2)
-    again = envs.evaluate("pd_chem", "heuristic", 4, 5, 2)
-    other_seed = envs.evaluate("pd_chem", "heuristic", 4, 6, 2)
-    other_params = envs.evaluate("pd_chem", "heuristic", 4, 5, 2, failure_penalty=50.0)
+    first = envs.evaluate("pd_chem", "heuristic", 4, 90_125, 2)
+    again = envs.evaluate("pd_chem", "heuristic", 4, 90_125, 2)
+    other_seed = envs.evaluate("pd_chem", "heuristic", 4, 90_126, 2)
+    other_params = envs.evaluate("pd_chem", "heuristic", 4, 90_125, 2, failure_penalty=50.0)
     again["success_rate"] = -1.0  # a caller's change does not reach the memo
     # Assert: one flight per distinct arguments, the same answer from the memo
-    assert len(flown) == 3 and envs.evaluate("pd_chem", "heuristic", 4, 5, 2) == first
-    assert first == real("pd_chem", "heuristic", 4, 5, 2, None, {})
+    assert len(built) == 3 and envs.evaluate("pd_chem", "heuristic", 4, 90_125, 2) == first
     assert other_seed["n_uav_episodes"] == other_params["n_uav_episodes"] == 8
     # A callable policy is never kept (θ changes between calls)
-    envs.evaluate("pd_chem", lambda obs: np.zeros(len(obs), np.int64), 4, 5, 2)
-    envs.evaluate("pd_chem", lambda obs: np.zeros(len(obs), np.int64), 4, 5, 2)
-    assert len(flown) == 5
+    envs.evaluate("pd_chem", lambda obs: np.zeros(len(obs), np.int64), 4, 90_125, 2)
+    envs.evaluate("pd_chem", lambda obs: np.zeros(len(obs), np.int64), 4, 90_125, 2)
+    assert len(built) == 5

@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterable, Sequence
 import msgpack
 import zmq
 
-from fedhub.runtime import codec, protocol
+from fedhub.runtime import codec, pending, protocol
 from fedhub.runtime.errors import ActorDiedError, ActorGaveUp, GetTimeout, RemoteError
 
 _PENDING = object()
@@ -82,7 +82,7 @@ def resolved(actor: str, value=_PENDING, error: BaseException | None = None) -> 
     return f
 
 
-class Client:
+class Client(pending.PendingCalls):
     """Per-process caller state (thread-safe; calls from several threads are serialised)."""
 
     def __init__(self, ctx: zmq.Context, events_address: str | None, curve: dict | None = None,
@@ -276,20 +276,9 @@ class Client:
             if deadline is not None and time.monotonic() >= deadline:
                 raise GetTimeout(f"actor {name!r} did not come back in time")
 
-    def fail_all(self, error: BaseException) -> None:
-        """The supervisor failed: every pending call and every later one fails with `error`."""
-        with self.lock:
-            self.failed = error
-            for f in self.pending.values():
-                f.set_error(error)
-            self.pending.clear()
-
     def close(self) -> None:
         with self.lock:
-            self.closed = True
-            for f in self.pending.values():
-                f.set_error(ActorDiedError(f.actor, "was stopped (system closed)"))
-            self.pending.clear()
+            self._close_pending()
             for s in self.socks.values():
                 s.close(0)
             self.socks.clear()

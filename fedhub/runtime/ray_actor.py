@@ -14,7 +14,7 @@ import traceback
 import numpy as np
 
 from fedhub.runtime import client as client_mod
-from fedhub.runtime import codec
+from fedhub.runtime import codec, pending
 from fedhub.runtime.errors import ActorDiedError, ActorGaveUp, GetTimeout, RemoteError, root_type_of
 from fedhub.runtime.handle import resolve_class
 
@@ -187,7 +187,7 @@ def host_class():
 # ---------------------------------------------------------------------------------------------
 
 
-class RayClient:
+class RayClient(pending.PendingCalls):
     """Process-wide caller of `ray://` handles; the `client.Client` interface `rt.get`, `rt.wait`
     and `rt.retry` poll (lock, poll, wait_alive, known, close)."""
 
@@ -313,17 +313,6 @@ class RayClient:
             except ray.exceptions.GetTimeoutError:
                 raise GetTimeout(f"actor {name!r} did not come back in time") from None
 
-    def fail_all(self, error: BaseException) -> None:
-        """The watcher failed: every pending and later call fails with `error`."""
-        with self.lock:
-            self.failed = error
-            for f in self.pending.values():
-                f.set_error(error)
-            self.pending.clear()
-
     def close(self) -> None:
         with self.lock:
-            self.closed = True
-            for f in self.pending.values():
-                f.set_error(ActorDiedError(f.actor, "was stopped (system closed)"))
-            self.pending.clear()
+            self._close_pending()
