@@ -8,8 +8,8 @@ ratio PER / uniform; then pooled over b (Wilcoxon signed-rank and paired t over 
 From the PER trials of all the sweeps given: per world, Spearman ρ between final success and
 KER at the converged stage (`ker_converged`) over the (K, b) configurations (mean over seeds,
 the paper's protocol) and over the trials, with p, a bootstrap CI (configurations resampled)
-and the power of the test to detect the paper's ρ (0.37 PD-Chem, 0.70 SD-Fire) at α = 0.05
-(Fisher z). Also the buffers' κ fraction from the trials' diagnostics. Markdown tables, and
+and the power of the test to detect the paper's ρ (0.37 PD-Chem, 0.70 SD-Fire) at α = 0.05:
+the report's own p and power (`fedhub.study.stats`: exact permutation p up to 9 points). Also the buffers' κ fraction from the trials' diagnostics. Markdown tables, and
 the last line one JSON object with every figure.
 """
 
@@ -27,6 +27,7 @@ import numpy as np
 from scipy import stats
 
 from fedhub.journal import rundir
+from fedhub.study import stats as study_stats
 
 PAPER_RHO = {"pd_chem": 0.37, "sd_fire": 0.70}
 
@@ -121,16 +122,6 @@ def pooled(cells: list[dict]) -> list[dict]:
     return out
 
 
-def power_spearman(rho: float, n: int, alpha: float = 0.05) -> float:
-    """Power of the two-sided test of ρ = 0 to detect a true ρ with n points (Fisher z,
-    Spearman's variance inflated by 1.06: Fieller, Hartley and Pearson 1957)."""
-    if n <= 3:
-        return float("nan")
-    z = math.atanh(abs(rho)) * math.sqrt((n - 3) / 1.06)
-    crit = stats.norm.ppf(1 - alpha / 2)
-    return float(stats.norm.cdf(z - crit) + stats.norm.cdf(-z - crit))
-
-
 def rho_ker(rows: list[dict], col: str = "ker_converged") -> list[dict]:
     """Spearman ρ of final success against `col` (ker_converged, ucr_mean or protocol.K)."""
     out = []
@@ -154,7 +145,7 @@ def rho_ker(rows: list[dict], col: str = "ker_converged") -> list[dict]:
                "cells": [[K, b, len(v)] for (K, b), v in sorted(configs.items())]}
         for name, x in (("configs", pts), ("trials", tp)):
             if len(x) >= 3 and np.ptp(x[:, 0]) > 0 and np.ptp(x[:, 1]) > 0:
-                res = stats.spearmanr(x[:, 0], x[:, 1])
+                res = study_stats.spearman(x[:, 0], x[:, 1])  # the report's: exact p for n <= 9
                 rng = np.random.default_rng(1)
                 boots = []
                 for _ in range(2000):
@@ -162,9 +153,9 @@ def rho_ker(rows: list[dict], col: str = "ker_converged") -> list[dict]:
                     if np.ptp(x[i, 0]) > 0 and np.ptp(x[i, 1]) > 0:
                         boots.append(stats.spearmanr(x[i, 0], x[i, 1]).statistic)
                 lo, hi = (np.percentile(boots, [2.5, 97.5]) if boots else (float("nan"),) * 2)
-                row[name] = {"rho": float(res.statistic), "p": float(res.pvalue),
-                             "ci": [float(lo), float(hi)],
-                             "power_at_paper_rho": power_spearman(PAPER_RHO.get(env, 0.5), len(x))}
+                row[name] = {"rho": res["rho"], "p": res["p"], "ci": [float(lo), float(hi)],
+                             "power_at_paper_rho": study_stats.power_spearman(
+                                 PAPER_RHO.get(env, 0.5), len(x))}
         out.append(row)
     return out
 
