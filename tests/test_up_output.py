@@ -145,3 +145,16 @@ def test_resume_with_more_trains_that_many_rounds_beyond_those_done(tmp_path, st
     assert "the run's total changes from 2 to 4 rounds (2 done)" in out
     assert [x.split()[1] for x in out.splitlines() if x.startswith("round ")] == ["3/4", "4/4"]
     assert rundir.read_summary(run_dir)["rounds"] == 4
+
+
+def test_header_says_when_each_local_step_draws_its_own_minibatch(tmp_path):
+    from fedhub import config
+    from fedhub.commands.up import header_line
+
+    # Prepare / Execute
+    plain = header_line(config.load(SMOKE), tmp_path, resume=False)
+    step = header_line(config.load(SMOKE, ["protocol.minibatches=step", "protocol.local_steps=3"]),
+                       tmp_path, resume=True)
+    # Assert
+    assert " b=16 B=" in plain and "per step" not in plain and plain.startswith("fedhub up: starting")
+    assert " b=16 per step ×3 B=" in step and step.startswith("fedhub up: resuming")
