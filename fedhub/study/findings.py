@@ -128,17 +128,10 @@ def _check_ucr_slope(axis: str, other: str):
         values = sorted(set(lay.cell_col(axis).tolist())) if lay.keys else []
         if len(values) < 2:
             raise NotMeasured(f"fewer than two values of {axis}")
-        X = _design(lay, [axis], other)
-        if len(lay) <= X.shape[1]:
-            raise NotMeasured("too few trials for the regression")
-        y = np.log(lay.col("ucr_mean"))
-        fit = _fit(lay, X, y)
-        beta, se, df = float(fit["beta"][1]), _se(fit, 1), fit["df"]
         span = math.log2(values[-1]) - math.log2(values[0])
+        beta, se, df, slopes, lo, hi = _log_linear(lay, _design(lay, [axis], other), "ucr_mean",
+                                                   span)
         sesoi = math.log(1 - UCR_SESOI) / span  # the claimed slope: at least a 10 % cut
-        idx, mask = lay.boot(cells_too=False)
-        slopes = stats.ols_within(X, y, idx, mask)[:, 1]
-        lo, hi = stats.ci(np.expm1(slopes * span))
         power = stats.power_z(-sesoi, _boot_se(slopes))
         verdict = stats.verdict(lo, hi, null=0.0, region=(-math.inf, -UCR_SESOI), side=-1,
                                 power=power, effect=math.expm1(beta * span))
@@ -151,6 +144,20 @@ def _check_ucr_slope(axis: str, other: str):
         return _result(f"OLS log UCR ~ log2 {name} + level of {other.split('.')[-1]}", len(lay),
                        rel, lo, hi, stats.t_p(beta, se, df), power, verdict, text)
     return check
+
+
+def _log_linear(lay: _Layout, X: np.ndarray, col: str, span: float):
+    """OLS of log `col` on the design X (column 1 the swept axis in log2): its coefficient, SE
+    and degrees of freedom, the bootstrap draws of it, and the 95 % CI of the relative change
+    over `span` octaves."""
+    if len(lay) <= X.shape[1]:
+        raise NotMeasured("too few trials for the regression")
+    y = np.log(lay.col(col))
+    fit = _fit(lay, X, y)
+    idx, mask = lay.boot(cells_too=False)
+    slopes = stats.ols_within(X, y, idx, mask)[:, 1]
+    lo, hi = stats.ci(np.expm1(slopes * span))
+    return float(fit["beta"][1]), _se(fit, 1), fit["df"], slopes, lo, hi
 
 
 def _boot_se(draws: np.ndarray) -> float | None:
@@ -344,21 +351,13 @@ def _check_energy_k(rows, env):
     if len(ks) < 2:
         raise NotMeasured("needs ≥ 2 values of K")
     axes = [K_KEY] + ([B_KEY] if len(set(lay.cell_col(B_KEY).tolist())) > 1 else [])
-    X = _design(lay, axes)
-    if len(lay) <= X.shape[1]:
-        raise NotMeasured("too few trials for the regression")
-    y = np.log(lay.col("energy_learn_kj"))
-    fit = _fit(lay, X, y)
-    beta, se, df = float(fit["beta"][1]), _se(fit, 1), fit["df"]
     span = math.log2(ks[-1]) - math.log2(ks[0])
+    beta, se, df, slopes, lo, hi = _log_linear(lay, _design(lay, axes), "energy_learn_kj", span)
     sds = [np.std([r["energy_learn_kj"] for r in c], ddof=1) / np.mean([r["energy_learn_kj"] for r in c])
            for c in lay.cells if len(c) > 1]
     noise = float(np.sqrt(np.mean(np.square(sds)))) if sds else None  # relative, seed to seed
     floor = max(ENERGY_SESOI, 2 * noise) if noise is not None else ENERGY_SESOI
     effect = math.expm1(beta * span)
-    idx, mask = lay.boot(cells_too=False)
-    slopes = stats.ols_within(X, y, idx, mask)[:, 1]
-    lo, hi = stats.ci(np.expm1(slopes * span))
     # At the smallest effect the claim needs; with no seed noise at all the power is 1.
     power = stats.power_z(math.log1p(floor) / span, _boot_se(slopes)) if noise is not None else None
     verdict = stats.verdict(lo, hi, null=0.0, region=(floor, math.inf), side=+1, power=power,
