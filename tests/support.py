@@ -87,3 +87,35 @@ def run_fedhub(*args: str, timeout: float = 120, **kw) -> subprocess.CompletedPr
         return procs.run([*FEDHUB, *args], timeout=timeout, **kw)
     finally:
         procs.close()
+
+
+def free_port() -> int:
+    """A loopback TCP port nothing listens on (now)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop_node_groups(procs: list[subprocess.Popen]) -> None:
+    """Kill what a test started with `start_new_session` (e.g. `ray start --block`): each
+    process group and all its descendants, by pid (a few Ray helpers leave the group)."""
+    import psutil
+
+    for p in reversed(procs):
+        try:
+            kids = psutil.Process(p.pid).children(recursive=True)
+        except psutil.Error:
+            kids = []
+        try:
+            os.killpg(p.pid, signal.SIGKILL)  # start_new_session: its pgid is its pid
+        except ProcessLookupError:
+            pass
+        for k in kids:
+            try:
+                k.kill()
+            except psutil.Error:
+                pass
+        p.wait(timeout=30)
+        psutil.wait_procs(kids, timeout=10)

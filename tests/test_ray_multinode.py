@@ -11,7 +11,6 @@ process mode.
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from support import SMOKE
+from support import SMOKE, free_port, stop_node_groups
 
 from fedhub import config
 from fedhub.job import driver
@@ -30,32 +29,6 @@ RAY = str(Path(sys.executable).with_name("ray"))
 pytestmark = [pytest.mark.slow, pytest.mark.fault]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stop(procs: list[subprocess.Popen]) -> None:
-    """Kill what we started: each `ray start` process group and all its descendants, by pid."""
-    for p in reversed(procs):
-        try:
-            kids = psutil.Process(p.pid).children(recursive=True)
-        except psutil.Error:
-            kids = []
-        try:
-            os.killpg(p.pid, signal.SIGKILL)  # start_new_session: its pgid is its pid
-        except ProcessLookupError:
-            pass
-        for k in kids:  # (a few Ray helpers leave the group)
-            try:
-                k.kill()
-            except psutil.Error:
-                pass
-        p.wait(timeout=30)
-        psutil.wait_procs(kids, timeout=10)
-
-
 @pytest.fixture
 def two_nodes(tmp_path):
     """A Ray head (1 CPU, custom resource `node_a`) and a second node offering `node_b`."""
@@ -63,7 +36,7 @@ def two_nodes(tmp_path):
 
     # Ray's unix socket paths must stay short: a temp dir right under /tmp, removed after.
     temp = tempfile.mkdtemp(prefix="fhray-")
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     common = ["--node-ip-address=127.0.0.1", "--num-cpus=1", f"--temp-dir={temp}",
               "--disable-usage-stats", "--block"]
@@ -94,7 +67,7 @@ def two_nodes(tmp_path):
         assert not ray.is_initialized()
         yield address
     finally:
-        _stop(procs)
+        stop_node_groups(procs)
         import shutil
 
         shutil.rmtree(temp, ignore_errors=True)

@@ -13,16 +13,14 @@ import csv
 import json
 import os
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
-import psutil
 import pytest
 import yaml
+from support import free_port, stop_node_groups
 
 from fedhub import cli
 
@@ -34,36 +32,10 @@ RAY = [sys.executable, "-c", "import sys; from ray.scripts.scripts import main; 
 pytestmark = pytest.mark.slow
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def stop_nodes(procs: list[subprocess.Popen]) -> None:
-    """Kill what we started: each `ray start` process group and all its descendants, by pid."""
-    for p in reversed(procs):
-        try:
-            kids = psutil.Process(p.pid).children(recursive=True)
-        except psutil.Error:
-            kids = []
-        try:
-            os.killpg(p.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        for k in kids:
-            try:
-                k.kill()
-            except psutil.Error:
-                pass
-        p.wait(timeout=30)
-        psutil.wait_procs(kids, timeout=10)
-
-
 def start_two_nodes(work: Path, log_dir: Path):
     """(address, procs, node dirs): a head and a second node, one CPU each, each started from
     its own working directory with its own Ray temp dir and sweep scratch dir."""
-    port = _free_port()
+    port = free_port()
     procs: list[subprocess.Popen] = []
     nodes = {}
     for name in ("head", "second"):
@@ -97,7 +69,7 @@ def start_two_nodes(work: Path, log_dir: Path):
             env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
         assert probe.returncode == 0, f"the two Ray nodes did not come up: {probe.stderr[-2000:]}"
     except BaseException:
-        stop_nodes(procs)
+        stop_node_groups(procs)
         for d in nodes.values():
             shutil.rmtree(d["temp"], ignore_errors=True)
         raise
@@ -110,7 +82,7 @@ def two_nodes(tmp_path):
     try:
         yield address, nodes
     finally:
-        stop_nodes(procs)
+        stop_node_groups(procs)
         for d in nodes.values():
             shutil.rmtree(d["temp"], ignore_errors=True)
 

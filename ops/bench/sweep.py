@@ -85,7 +85,8 @@ def ray_sweep(s: spec_mod.Spec, tmp: Path) -> float:
     import ray
 
     sys.path.insert(0, str(ROOT / "tests"))
-    from test_sweep_ray import start_two_nodes, stop_nodes
+    from support import stop_node_groups
+    from test_sweep_ray import start_two_nodes
 
     from fedhub import cli
 
@@ -100,7 +101,7 @@ def ray_sweep(s: spec_mod.Spec, tmp: Path) -> float:
         return wall
     finally:
         ray.shutdown()
-        stop_nodes(procs)
+        stop_node_groups(procs)
         for d in nodes.values():
             shutil.rmtree(d["temp"], ignore_errors=True)
 
