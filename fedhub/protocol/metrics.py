@@ -67,7 +67,9 @@ STAGES = ("discovery", "refinement")
 def ucr(indices) -> float:
     """Union coverage ratio (eq. 5): distinct buffer indices in the K minibatches / (K·b).
 
-    `indices` is the int array [K, b] of one round's sampled buffer indices (replay.Sample.indices).
+    `indices` is the int array [K, b] of one round's sampled buffer indices (replay.Sample.indices);
+    with a minibatch per local step (`protocol.minibatches` = step) [K, local_steps·b], every
+    draw of the round counted.
     """
     idx = np.asarray(indices)
     if idx.ndim != 2 or idx.size == 0:
