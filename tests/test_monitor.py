@@ -16,6 +16,7 @@ import time
 
 import pytest
 from rich.console import Console
+from support import SMOKE
 
 from fedhub import cli, monitor
 from fedhub.journal import rundir
@@ -478,3 +479,20 @@ def test_the_newest_round_label_sits_under_the_newest_bar():
     assert "round 30" in axis and "round 10" not in axis
     assert axis.rstrip().endswith("round 30")
     assert len(axis.rstrip()) == len(bottom.rstrip().rstrip("┈")) == 6 + 12
+
+
+def test_header_shows_the_rounds_shape_as_fedhub_up_words_it(tmp_path):
+    from fedhub import config
+    from fedhub.monitor.state import RunState
+
+    # Prepare: the run_started event of a run with a minibatch per local step, and an older one
+    p = config.load(SMOKE, ["protocol.minibatches=step", "protocol.local_steps=3"]).protocol
+    new, old = RunState(), RunState()
+    new.apply_event({"kind": "run_started", "t": 1.0, "world": "pd_chem", "K": p.K, "b": p.b,
+                     "budget": p.budget, "shape": p.shape_text()})
+    old.apply_event({"kind": "run_started", "t": 1.0, "world": "pd_chem", "K": 4, "b": 16,
+                     "budget": 96})
+    # Execute / Assert
+    assert p.shape_text() == f"K={p.K} b={p.b} per step ×3 B={p.budget}"
+    assert p.shape_text() in new.describe()
+    assert "K=4 b=16 B=96" in old.describe()

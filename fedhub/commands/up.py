@@ -88,9 +88,8 @@ def header_line(cfg, run_dir: Path, resume: bool) -> str:
     """The first line of a job: what runs where."""
     t, p = cfg.topology, cfg.protocol
     verb = "resuming" if resume else "starting"
-    b = f"b={p.b}" + (f" per step ×{p.local_steps}" if p.minibatches == "step" else "")
     return (f"fedhub up: {verb} {cfg.run.name or 'run'} · {cfg.env.name} · {cfg.run.rounds} rounds "
-            f"· {t.clusters} clusters × {t.uavs_per_cluster} UAVs · K={p.K} {b} B={p.budget} "
+            f"· {t.clusters} clusters × {t.uavs_per_cluster} UAVs · {p.shape_text()} "
             f"· {cfg.runtime.mode} mode · run dir {run_dir}")
 
 

@@ -177,6 +177,12 @@ class ProtocolConfig(Section):
     stage_switch_round: int = Field(0, ge=0)
     """stage = schedule: the first round diagnosed as refinement (earlier ones: discovery)"""
 
+    def shape_text(self) -> str:
+        """The round's shape in one phrase, as `fedhub up` and the monitor show it:
+        "K=16 b=64 B=512", "K=16 b=64 per step ×16 B=512" with a minibatch per local step."""
+        step = f" per step ×{self.local_steps}" if self.minibatches == "step" else ""
+        return f"K={self.K} b={self.b}{step} B={self.budget}"
+
     @field_validator("stage_switch_round", mode="before")
     @classmethod
     def _unset_switch_round(cls, v):

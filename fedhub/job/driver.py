@@ -446,10 +446,11 @@ class _ServerBehind(Exception):
 
 
 def _what(cfg) -> dict:
-    """What the run is, for `run_started` (the monitor's header): world, sizes, K, b, B."""
+    """What the run is, for `run_started` (the monitor's header): world, sizes, K, b, B, and the
+    round's shape as `fedhub up` words it (`shape`)."""
     t, p = cfg.topology, cfg.protocol
     return {"world": cfg.env.name, "clusters": t.clusters, "uavs_per_cluster": t.uavs_per_cluster,
-            "K": p.K, "b": p.b, "budget": p.budget}
+            "K": p.K, "b": p.b, "budget": p.budget, "shape": p.shape_text()}
 
 
 def _chaos_targets(system) -> list:

@@ -142,7 +142,9 @@ class RunState:
         parts = [str(i["world"])] if i.get("world") else []
         if i.get("clusters") is not None:
             parts.append(f"{i['clusters']} clusters × {i.get('uavs_per_cluster')} UAVs")
-        if i.get("K") is not None:
+        if i.get("shape"):
+            parts.append(str(i["shape"]))
+        elif i.get("K") is not None:  # a run dir from before `shape`
             parts.append(f"K={i['K']} b={i.get('b')} B={i.get('budget')}")
         total = self.rounds_total if self.rounds_total is not None else i.get("rounds")
         if total is not None:
