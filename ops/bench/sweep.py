@@ -29,20 +29,24 @@ Prints one JSON object as the last line.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import shutil
-import subprocess
-import sys
-import tempfile
-import time
-from pathlib import Path
 
-import yaml
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy, as a sweep's workers have it: one BLAS thread
 
-from fedhub.study import spec as spec_mod
-from fedhub.study import sweep
+import argparse  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import yaml  # noqa: E402
+
+from fedhub.study import spec as spec_mod  # noqa: E402
+from fedhub.study import sweep  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
