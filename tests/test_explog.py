@@ -124,3 +124,37 @@ def test_fsync_policy_syncs_each_append(tmp_path, monkeypatch):
     with explog.ExperienceLog(tmp_path / "b.log", fsync=False) as log:
         log.append(explog.COLLECTED, 0, _rows(2, 0))
     assert len(calls) == n0 + 1  # the flush-only policy never syncs
+
+
+def test_records_are_stored_uncompressed_and_deflated_ones_still_read(tmp_path, monkeypatch):
+    import io
+    import zipfile
+
+    # Prepare: one record as earlier versions wrote it (deflated npz), then one as now
+    path = tmp_path / "experience.log"
+
+    def deflated(arrays):
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        return buf.getvalue()
+
+    with monkeypatch.context() as m:
+        m.setattr(explog, "_encode", deflated)
+        with explog.ExperienceLog(path) as log:
+            log.append(explog.COLLECTED, 0, _rows(64, 0))
+    with explog.ExperienceLog(path) as log:
+        log.append(explog.COLLECTED, 1, _rows(64, 1))
+    # Execute
+    recs = explog.read_log(path)
+    recs = recs[0] if isinstance(recs, tuple) else recs
+    # Assert: both read back exactly; the new one's members are stored, not deflated
+    assert [r.round for r in recs] == [0, 1]
+    for r, seed in zip(recs, (0, 1), strict=True):
+        want = _rows(64, seed)
+        assert all(np.array_equal(r.arrays[k], want[k]) for k in want)
+    raw = path.read_bytes()
+    for r, kind in zip(recs, (zipfile.ZIP_DEFLATED, zipfile.ZIP_STORED), strict=True):
+        end = recs[1].offset if r is recs[0] else len(raw)
+        start = raw.index(b"PK", r.offset)
+        with zipfile.ZipFile(io.BytesIO(raw[start:end])) as z:
+            assert {i.compress_type for i in z.infolist()} == {kind}

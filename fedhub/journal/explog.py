@@ -12,7 +12,7 @@ File layout (`replay/c<c>/experience.log`, format 2)::
     then records, each:
       header  <4s I q Q I I>  b"REC2", kind, round, payload length, crc32(payload),
                               crc32 of the header's first 28 bytes
-      payload               an .npz archive (numpy arrays only, compressed; never pickled)
+      payload               an .npz archive (numpy arrays only, stored uncompressed; never pickled)
 
 Both the header and the payload are checksummed, so damage is never mistaken for data: a
 flipped round or length field fails the header's own CRC. Kinds of trouble, and what a reader
@@ -113,8 +113,12 @@ class ScanResult:
 
 
 def _encode(arrays: dict[str, np.ndarray]) -> bytes:
+    # Stored, not deflated: deflate costs 4.4-4.9 ms a round's 512 transitions (the float
+    # columns hardly compress: 92 KB against 128 KB stored), storing 0.6 ms; the round's
+    # durability is the fsync and this (docs/benchmarks.md, "Reliability"). Logs written
+    # compressed by earlier versions read the same (np.load reads both).
     buf = io.BytesIO()
-    np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
     return buf.getvalue()
 
 
