@@ -248,10 +248,7 @@ def test_per_batched_draws_and_weights_equal_the_per_item_reference_bit_for_bit(
     expected = np.array([[_per_item_draw(values, tree.n_leaves, float(x)) for x in row] for row in prefix])
     np.testing.assert_array_equal(indices, expected)
     q = tree.leaves()[expected]
-    ratio = q / tree.leaves()[:2500].min()
-    # The weights: float32's power of the same ratios exactly, the float64 power to its precision
-    np.testing.assert_array_equal(weights, replay.power32(ratio, -0.4))
-    np.testing.assert_allclose(weights, (ratio ** -0.4).astype(np.float32), rtol=1e-6, atol=0)
+    np.testing.assert_array_equal(weights, ((q / tree.leaves()[:2500].min()) ** -0.4).astype(np.float32))
     assert indices.flags.c_contiguous and weights.flags.c_contiguous
 
 
@@ -287,18 +284,3 @@ def test_gather_keeps_numpys_index_rules_outside_the_stored_range():
     assert buf.gather(np.array([-1]))["x"].tolist() == [3.0]
     with pytest.raises(IndexError):
         buf.gather(np.array([4]))
-
-
-def test_priority_powers_are_float32_precise_and_never_overflow():
-    # Prepare: ordinary |δ|, and |δ| past float32's range (its power would be inf in float32)
-    buf = replay.make_replay("per", 8, SCHEMA, alpha=0.6, beta=0.4)
-    buf.add(rows(4))
-    td = np.array([0.0, 0.3, 12.0, 7.5])
-    # Execute / Assert: p^α to float32 precision
-    buf.update_priorities(np.arange(4), td)
-    np.testing.assert_allclose(buf._tree.leaves()[:4], (td + buf.eps) ** 0.6, rtol=1e-6)
-    # Execute / Assert: a huge |δ| takes float64's power, exactly, and the total stays finite
-    buf.update_priorities(np.arange(2), [1e35, 1.0])
-    assert buf._tree.leaves()[0] == (1e35 + buf.eps) ** 0.6 and np.isfinite(buf._tree.total)
-    _, w = buf.sample_indices(4, np.random.default_rng(0), k=2)
-    assert np.isfinite(w).all() and (w > 0).all() and (w <= 1).all()

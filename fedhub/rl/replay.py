@@ -19,7 +19,7 @@ import numpy as np
 from fedhub.rl.sumtree import SumTree
 
 __all__ = ["EPISODE_DEFAULTS", "REPLAY_KINDS", "INSERT_PRIORITIES", "Schema", "PrioritizedReplay", "UniformReplay", "Sample",
-           "SumTree", "make_replay", "beta_at", "power32", "transition_schema"]
+           "SumTree", "make_replay", "beta_at", "transition_schema"]
 
 Schema = dict[str, tuple[tuple[int, ...], Any]]
 
@@ -242,19 +242,6 @@ class UniformReplay(_Replay):
         return indices, np.ones((k, b), dtype=np.float32)
 
 
-#: Below this a power is taken in float32 (`power32`); above it float32 would overflow.
-POWER32_MAX = 1e30
-
-
-def power32(x: np.ndarray, e: float) -> np.ndarray:
-    """x**e (x > 0) as float32 exp(e·log x): 4x cheaper than float64 `**` on 16,384 values
-    (SIMD float32 log/exp; docs/benchmarks.md, "PER"), relative error ~1e-7 — the precision of
-    the float32 IS weights, far below what a priority means."""
-    y = np.log(x.astype(np.float32))
-    y *= np.float32(e)
-    return np.exp(y, out=y)
-
-
 class PrioritizedReplay(_Replay):
     """Proportional prioritized replay: P(i) = p_i^α / Σ_j p_j^α with p_i = |δ_i| + ε.
 
@@ -298,9 +285,8 @@ class PrioritizedReplay(_Replay):
             p = np.abs(np.asarray(td_abs, dtype=np.float64)) + self.eps
             if not np.isfinite(p).all():
                 raise ValueError("replay.add: td_abs has non-finite values")
-            p_max = float(p.max()) if p.size else 0.0
-            self._tree.set(idx, self._powered(p, p_max))
-            self.max_priority = max(self.max_priority, p_max)
+            self._tree.set(idx, p**self.alpha)
+            self.max_priority = max(self.max_priority, float(p.max()) if p.size else 0.0)
             return
         if self.insert_priority == "mean":
             # Mean of the stored transitions' p (before α), excluding the slots being overwritten.
@@ -310,10 +296,6 @@ class PrioritizedReplay(_Replay):
         else:
             prio = self.max_priority
         self._tree.set(idx, np.full(idx.shape, prio**self.alpha))
-
-    def _powered(self, p: np.ndarray, p_max: float) -> np.ndarray:
-        """The leaves q = p^α of priorities p (all ≤ p_max): in float32 unless that overflows."""
-        return power32(p, self.alpha) if p_max < POWER32_MAX else p**self.alpha
 
     def probabilities(self) -> np.ndarray:
         """P(i) of every stored slot (float64 [len(self)]), for tests and diagnostics."""
@@ -338,10 +320,12 @@ class PrioritizedReplay(_Replay):
         # scale. With P(i) = q_i / Σq (q = p^α) the Σq and N cancel:  w_i = (q_i / q_min)^-β.
         # q_min is a scan of the stored leaves: 0.03 ms at N = 100,000, where keeping a min tree
         # current costs 0.27 ms per batch of 16,384 updates (docs/benchmarks.md, "PER"). The
-        # power is float32's (the weights' own precision).
+        # powers stay float64's: float32 exp/log is 4x cheaper but changes every PER run's draws
+        # in the last bits, so no documented run would reproduce bit for bit (docs/benchmarks.md).
         q /= tree.leaves()[: self._size].min()
+        q **= -self.beta
         indices = np.ascontiguousarray(leaf.T)
-        return indices, np.ascontiguousarray(power32(q, -self.beta).T)
+        return indices, q.T.astype(np.float32, order="C")
 
     def update_priorities(self, indices, td_abs) -> None:
         """p_i = |δ_i| + ε for the given slots (any shape, e.g. [K, b]); a repeated slot keeps its
@@ -357,7 +341,8 @@ class PrioritizedReplay(_Replay):
             raise ValueError("update_priorities: td_abs has non-finite values")
         if idx.min() < 0 or idx.max() >= self._size:
             raise IndexError(f"update_priorities: indices outside the stored range [0, {self._size})")
-        self._tree.set(idx, self._powered(p, p_max))
+        p **= self.alpha
+        self._tree.set(idx, p)
         self.max_priority = max(self.max_priority, p_max)
 
     def state_dict(self):
