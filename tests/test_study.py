@@ -308,6 +308,12 @@ def test_findings_are_tested_at_a_k_the_grid_does_not_vary(tmp_path, legacy):
     assert verdicts[("per_chem", "pd_chem")]["n"] == 9  # 3 b x 3 seeds, paired
     # What a single K cannot show is said, not tested
     assert {"ucr_k", "energy_k", "b_success"} <= {f["id"] for f in untested}
+    if legacy:  # a trial whose config this version cannot read: that row only goes without K
+        bad = rows[0]["trial"]
+        (d / "trials" / bad / "config.yaml").write_text("protocol: {K: -5}\n")
+        again = {r["trial"]: r for r in report.load_rows(d)}
+        assert again[bad]["protocol.K"] is None
+        assert all(r["protocol.K"] == 16 for t, r in again.items() if t != bad)
 
 
 def test_spearman_p_is_exact_for_few_configurations():

@@ -26,19 +26,24 @@ def load_rows(sweep_dir: str | Path) -> list[dict]:
     for r in rows:
         if any(r.get(k) is None for k in DESIGN):
             for k, v in _trial_design(Path(sweep_dir), r.get("trial")).items():
-                r.setdefault(k, v)
-                r[k] = v if r[k] is None else r[k]
+                if r.get(k) is None:
+                    r[k] = v
     return rows
 
 
 def _trial_design(sweep_dir: Path, trial: str | None) -> dict:
-    """DESIGN of one trial from its run dir's config; empty when it has none."""
+    """DESIGN of one trial from its run dir's config; empty when it has none or this version
+    cannot read it (the findings that need it then say so instead of the report failing)."""
+    from fedhub.config import ConfigError
     from fedhub.journal import rundir
 
     rd = rundir.RunDir(sweep_dir / "trials" / str(trial))
     if not trial or not rd.config_path.is_file():
         return {}
-    return design(rd.config())
+    try:
+        return design(rd.config())
+    except ConfigError:
+        return {}
 
 
 def finite(x) -> bool:
