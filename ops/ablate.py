@@ -53,8 +53,14 @@ def trial_cmd(config: str, run_dir: Path, seed: int, rounds: int | None, overrid
 
 
 def run_trial(cmd: list[str], run_dir: Path) -> tuple[bool, float]:
+    """Run one trial's `fedhub up` command into `run_dir` (log beside it, one BLAS thread):
+    (finished, seconds). A finished run dir is reused; one whose lock holder is alive belongs
+    to another invocation running it now and is left alone (not finished here, 0 s)."""
     if (run_dir / rundir.SUMMARY).is_file():
         return True, 0.0
+    pid = rundir.holder(run_dir) if run_dir.exists() else None
+    if pid is not None and rundir.pid_alive(pid):
+        return False, 0.0
     if run_dir.exists():
         import shutil
 

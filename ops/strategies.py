@@ -23,11 +23,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import json
-import os
-import shutil
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,6 +32,9 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from fedhub.journal import rundir  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "ops"))
+import ablate  # noqa: E402  (ops/ablate.py: the trial runner)
 
 NOCHECK = ["aggregation.check.enabled=false"]
 
@@ -70,19 +69,8 @@ def trials(kind: str) -> dict[str, tuple[list[str], str | None]]:
 
 
 def run_trial(cmd: list[str], run_dir: Path) -> float:
-    if (run_dir / rundir.SUMMARY).is_file():
-        return 0.0
-    pid = rundir.holder(run_dir) if run_dir.exists() else None
-    if pid is not None and rundir.pid_alive(pid):
-        return 0.0  # another invocation is running this trial
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    run_dir.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    t0 = time.time()
-    with open(run_dir.parent / f"{run_dir.name}.log", "w") as log:
-        subprocess.call(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
-    return time.time() - t0
+    """`ops/ablate.py`'s trial runner (reuse, skip a trial another invocation runs); seconds."""
+    return ablate.run_trial(cmd, run_dir)[1]
 
 
 def read_trial(run_dir: Path) -> dict | None:
