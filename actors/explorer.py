@@ -19,6 +19,18 @@ _EP_UID = 10**15
 _EP_ROUND = 10**9
 
 
+def spec_of(vec) -> dict:
+    """A world's spec as its explorers report it (`Explorer.spec`): what the cluster head needs
+    to build its replay, dims and metadata column dtypes. The builder computes it from the
+    config (`topology.world_spec`) so that no actor has to start first to tell it."""
+    from fedhub import envs
+
+    return {"obs_dim": int(vec.obs_dim), "n_actions": int(vec.n_actions),
+            "n_agents": int(vec.n_agents), "battery_j": float(vec.profile.battery_j),
+            "episode": {k: np.dtype(v).str for k, v in envs.EPISODE_COLUMNS.items()},
+            "meta": {k: np.dtype(v).str for k, v in envs.META_COLUMNS.items()}}
+
+
 class Explorer:
     """Steps `n_envs` instances of `n_uavs` UAVs each with ε-greedy actions from θ_t.
 
@@ -55,10 +67,7 @@ class Explorer:
 
     def spec(self) -> dict:
         """What the cluster head needs to build its replay: dims and metadata column dtypes."""
-        return {"obs_dim": int(self.vec.obs_dim), "n_actions": int(self.vec.n_actions),
-                "n_agents": int(self.vec.n_agents), "battery_j": float(self.vec.profile.battery_j),
-                "episode": {k: np.dtype(v).str for k, v in self.episode_columns.items()},
-                "meta": {k: np.dtype(v).str for k, v in self.meta_columns.items()}}
+        return spec_of(self.vec)
 
     def _start(self, round_: int) -> None:
         self._first_round = int(round_)

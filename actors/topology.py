@@ -1,9 +1,9 @@
 """The builder: spawns every actor of a run from its config, then connects them by handles.
 
-Spawning and wiring live here, not in the actors (Acme's builder/components split). Order:
-explorers and learners first (one probe explorer tells the env's dimensions), then the cluster
-heads and the global server; only when everything is up are the handles passed down
-(`ClusterHead.connect`, `GlobalServer.connect`).
+Spawning and wiring live here, not in the actors (Acme's builder/components split). The env's
+dimensions come from the config (`world_spec`), peers get each other's handles as constructor
+arguments, and where the mode can make handles before the actors run every actor starts at once
+(`build`).
 
 Names: `explorer-c<c>-<i>`, `learner-c<c>-<i>`, `cluster-head-c<c>`, `global-server`; labels
 carry `role` and `cluster` into actors.json.
@@ -74,7 +74,12 @@ def placement(system, cfg, cluster: int | None) -> dict:
 def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
     """Spawn the whole topology of `cfg` (a `fedhub.config.Config`, or its `model_dump()`) on
     `system` and connect it. Sections cross to the actors as `model_dump()` plain data and each
-    constructor rebuilds its model (`config.section_of`): the codec carries no pickle."""
+    constructor rebuilds its model (`config.section_of`): the codec carries no pickle.
+
+    Where the mode knows an actor's address before it runs (`System.handle_ahead`: ipc, local,
+    ray), every actor starts in one `spawn_all`, with its peers' handles as constructor
+    arguments (no constructor calls a peer); otherwise (tcp) in three groups: explorers and
+    learners, the cluster heads, the server. `timeout` is kept for callers; unused."""
     from fedhub import config
     from fedhub import runtime as rt
 
@@ -82,13 +87,15 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
     rtc = cfg.runtime
     restart = rt.Restart(intensity=rtc.restart_intensity, period=rtc.restart_period_s)
     clusters = range(cfg.topology.clusters)
-    # Each group is started at once (`spawn_all`: in parallel in process and ray mode).
+    spec = world_spec(cfg)
+    starter = _Starter(system)
     n_exp = cfg.topology.explorer_procs
-    started = iter(system.spawn_all([r for c in clusters
-                                     for r in explorer_requests(system, cfg, c, restart)]))
+    exp_reqs = [r for c in clusters for r in explorer_requests(system, cfg, c, restart)]
+    pool_reqs, layout = learner_requests(system, cfg, spec=spec, restart=restart)
+    started = iter(starter.start([*exp_reqs, *pool_reqs]))
     explorers = [[next(started) for _ in range(n_exp)] for _ in clusters]
-    spec = rt.get(explorers[0][0].spec.remote(), timeout=timeout)
-    learners = spawn_learners(system, cfg, spec=spec, restart=restart)
+    pool = [next(started) for _ in pool_reqs]
+    learners = [[pool[i] for i in order] for order in layout]
     # The cluster heads and the server hold the run's state (replay, θ). They rebuild it from the
     # run dir in their constructors (experience log; per-round commit), so they are restarted in
     # place like the others, and get their peers' handles as constructor arguments (a restart
@@ -96,19 +103,55 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
     # restart would lose that state: then they are never restarted and their death ends the run.
     durable = run_dir is not None and cfg.replay.log_experience
     stateful = restart if durable else rt.Restart(intensity=0)
-    heads = system.spawn_all([cluster_head_request(system, cfg, cluster=c, spec=spec,
-                                                   run_dir=run_dir, explorers=explorers[c],
-                                                   learners=learners[c], restart=stateful)
-                              for c in clusters])
-    server = spawn_global_server(system, cfg, spec=spec, cluster_heads=heads, run_dir=run_dir,
-                                 restart=stateful)
+    heads = starter.start([cluster_head_request(system, cfg, cluster=c, spec=spec,
+                                                run_dir=run_dir, explorers=explorers[c],
+                                                learners=learners[c], restart=stateful)
+                           for c in clusters])
+    server, = starter.start([global_server_request(system, cfg, spec=spec, cluster_heads=heads,
+                                                   run_dir=run_dir, restart=stateful)])
+    starter.finish()
     return Topology(server, heads, explorers, learners, spec)
 
 
-def spawn_explorers(system, cfg, *, cluster: int, restart) -> list:
-    """Cluster `cluster`'s Explorer processes; each flies its share of the explorer UAVs in
-    `envs_per_explorer` env instances."""
-    return system.spawn_all(explorer_requests(system, cfg, cluster, restart))
+class _Starter:
+    """Starts groups of actors: queued, with handles made ahead, while the mode can make them;
+    a group whose handles it cannot make first starts what is queued, then itself."""
+
+    def __init__(self, system):
+        self.system, self.queued = system, []
+
+    def start(self, requests: list[dict]) -> list:
+        ahead = [self.system.handle_ahead(r["cls"], r["name"]) for r in requests]
+        if all(h is not None for h in ahead):
+            self.queued.extend(requests)
+            return ahead
+        self.finish()
+        return self.system.spawn_all(requests)
+
+    def finish(self) -> None:
+        """Start everything queued, all at once; `SpawnError` names the first that failed."""
+        queued, self.queued = self.queued, []
+        if queued:
+            self.system.spawn_all(queued)
+
+
+def world_spec(cfg) -> dict:
+    """The world's spec as every Explorer of `cfg` reports it (`Explorer.spec`), computed here
+    from the config: one env of an explorer's shape, built and dropped."""
+    from fedhub import envs
+    from fedhub.actors.explorer import spec_of
+
+    top = cfg.topology
+    n_envs = top.envs_per_explorer
+    vec = envs.make_vec(cfg.env.name, n_envs=n_envs,
+                        n_uavs=rules.uavs_per_env(top.explorer_uavs, top.explorer_procs, n_envs),
+                        seed=int(cfg.run.seed), world=cfg.env.world_options(), **cfg.env.params)
+    try:
+        return spec_of(vec)
+    finally:
+        close = getattr(vec, "close", None)
+        if callable(close):
+            close()
 
 
 def explorer_requests(system, cfg, cluster: int, restart) -> list[dict]:
@@ -125,9 +168,10 @@ def explorer_requests(system, cfg, cluster: int, restart) -> list[dict]:
             for i in range(top.explorer_procs)]
 
 
-def spawn_learners(system, cfg, *, spec: dict, restart) -> list[list]:
-    """Every cluster's Learner processes, in the order the cluster calls them: its own
-    `learner_procs`, or the one shared pool (`learner_pool`) rotated per cluster."""
+def learner_requests(system, cfg, *, spec: dict, restart) -> tuple[list[dict], list[list[int]]]:
+    """`spawn` arguments of every Learner process, and per cluster the order it calls them in
+    (indices into the requests): its own `learner_procs`, or the one shared pool
+    (`learner_pool`) rotated per cluster."""
     from fedhub import config
 
     top = cfg.topology
@@ -140,23 +184,13 @@ def spawn_learners(system, cfg, *, spec: dict, restart) -> list[list]:
                             "cluster": "pool" if cluster is None else str(cluster)},
                     **placement(system, cfg, cluster))
 
-    # All at once (`spawn_all`: in parallel in process and ray mode).
     if top.learner_pool:
-        pool = system.spawn_all([learner(f"learner-pool-{i}", None)
-                                 for i in range(top.learner_pool)])
-        return [rules.rotated(pool, c) for c in range(top.clusters)]
-    started = iter(system.spawn_all([learner(learner_name(c, i), c)
-                                     for c in range(top.clusters)
-                                     for i in range(top.learner_procs)]))
-    return [[next(started) for _ in range(top.learner_procs)] for _ in range(top.clusters)]
-
-
-def spawn_cluster_head(system, cfg, *, cluster: int, spec: dict, run_dir: str | None,
-                       explorers: list, learners: list, restart):
-    """Cluster `cluster`'s head, given its peers' handles (a restart reruns the constructor)."""
-    return system.spawn(**cluster_head_request(system, cfg, cluster=cluster, spec=spec,
-                                               run_dir=run_dir, explorers=explorers,
-                                               learners=learners, restart=restart))
+        members = list(range(top.learner_pool))
+        return ([learner(f"learner-pool-{i}", None) for i in members],
+                [rules.rotated(members, c) for c in range(top.clusters)])
+    n = top.learner_procs
+    return ([learner(learner_name(c, i), c) for c in range(top.clusters) for i in range(n)],
+            [[c * n + i for i in range(n)] for c in range(top.clusters)])
 
 
 def cluster_head_request(system, cfg, *, cluster: int, spec: dict, run_dir: str | None,
@@ -170,12 +204,12 @@ def cluster_head_request(system, cfg, *, cluster: int, spec: dict, run_dir: str 
                 **placement(system, cfg, cluster))
 
 
-def spawn_global_server(system, cfg, *, spec: dict, cluster_heads: list, run_dir: str | None,
-                        restart):
-    """The global server, given the cluster heads' handles."""
+def global_server_request(system, cfg, *, spec: dict, cluster_heads: list, run_dir: str | None,
+                          restart) -> dict:
+    """`spawn` arguments of the global server (for `system.spawn_all`)."""
     from fedhub import config
 
-    return system.spawn(GlobalServer, name="global-server",
-                        args=(config.to_dict(cfg), spec, cluster_heads, run_dir),
-                        restart=restart, labels={"role": "global_server", "cluster": ""},
-                        **placement(system, cfg, None))
+    return dict(cls=GlobalServer, name="global-server",
+                args=(config.to_dict(cfg), spec, cluster_heads, run_dir),
+                restart=restart, labels={"role": "global_server", "cluster": ""},
+                **placement(system, cfg, None))

@@ -29,11 +29,13 @@ class LocalSystem(System):
         client_mod.local_systems[self.id] = self
         self._write_table()
 
+    def _address_ahead(self, name: str) -> str:
+        return f"local://{self.id}/{name}"
+
     def spawn(self, cls, name: str, args=(), kwargs=None, restart: Restart | None = None,
               labels: dict | None = None, **_placement) -> ActorHandle:
         """Construct the actor here; `SpawnError` if its constructor raises."""
-        rec = self._new_record(cls, name, args, kwargs, restart, labels,
-                               lambda n: f"local://{self.id}/{n}")
+        rec = self._new_record(cls, name, args, kwargs, restart, labels, self._address_ahead)
         try:
             self._construct(rec)
         except SpawnError:

@@ -177,6 +177,9 @@ class ProcessSystem(Supervision, System):
         self._write_table()
 
     # -- spawning ----------------------------------------------------------------------
+    def _address_ahead(self, name: str) -> str | None:
+        return self._address_of(name) if self.transport == "ipc" else None
+
     def _address_of(self, name: str, port: int | None = None) -> str:
         if self.transport == "ipc":
             return f"ipc://{self.sock_dir}/{name}"

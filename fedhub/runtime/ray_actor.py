@@ -113,17 +113,6 @@ class _Host:
                 "node": ray.get_runtime_context().get_node_id()}
 
 
-def preload_hook() -> None:
-    """Ray's worker setup hook: import what every actor needs (`FEDHUB_RAY_PRELOAD`)."""
-    import importlib
-
-    for mod in filter(None, os.environ.get("FEDHUB_RAY_PRELOAD", "").split(",")):
-        try:
-            importlib.import_module(mod)
-        except Exception:  # an actor that needs it reports the import error itself
-            pass
-
-
 def _count_start(spec: dict, reconstructed: bool) -> int:
     """Restarts of this actor so far (for `on_restart`), kept in Ray's KV store across processes."""
     try:

@@ -97,13 +97,12 @@ class RaySystem(System):
         if self.owns_ray:
             env = {k: os.environ.get(k, "1") for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                        "MKL_NUM_THREADS")}
-            # Every Ray worker of this job imports `preload` when it starts (as the process
-            # mode's forkserver does), so an actor's (re)start does not pay for torch's import
-            # when Ray hands it a worker it started ahead.
-            env["FEDHUB_RAY_PRELOAD"] = ",".join(preload)
+            # No `preload` here (unlike the forkserver): Ray starts a fresh worker for every
+            # actor and every restart, so a module imported by every worker is only paid for
+            # again by each, also by those that never need it (torch: ~1.5 CPU-s per worker;
+            # a restart takes Ray's ~2 s either way, measured in docs/benchmarks.md).
             kw = dict(namespace=self.namespace, include_dashboard=False, log_to_driver=False,
-                      runtime_env={"env_vars": env,
-                                   "worker_process_setup_hook": "fedhub.runtime.ray_actor.preload_hook"})
+                      runtime_env={"env_vars": env})
             if ray_address is None:
                 # A private temp dir (short: Ray's unix socket paths live in it), removed at
                 # close, so runs leave no session dirs behind in /tmp/ray.
@@ -151,12 +150,14 @@ class RaySystem(System):
         deadline = time.monotonic() + self.start_timeout * max(1, len(started))
         return [self._await_start(*s, deadline=deadline) for s in started]
 
+    def _address_ahead(self, name: str) -> str:
+        return f"ray://{self.namespace}/{name}"
+
     def _begin(self, cls, name, args, kwargs, restart, labels, resources, scheduling,
                **unknown):
         if unknown:
             raise TypeError(f"spawn() got unexpected arguments {sorted(unknown)}")
-        rec = self._new_record(cls, name, args, kwargs, restart, labels,
-                               lambda n: f"ray://{self.namespace}/{n}")
+        rec = self._new_record(cls, name, args, kwargs, restart, labels, self._address_ahead)
         spec = {"name": name, "cls": rec.cls, "namespace": self.namespace,
                 "threads": self.threads_per_actor, "on_restart": rec.restart.on_restart}
         opts = dict(name=name, namespace=self.namespace, num_cpus=0, max_task_retries=0,

@@ -142,6 +142,17 @@ class System:
         and ray mode start them in parallel. `SpawnError` names the first that failed."""
         return [self.spawn(**r) for r in requests]
 
+    def handle_ahead(self, cls, name: str) -> ActorHandle | None:
+        """The handle actor `name` of class `cls` will have once spawned, made before it exists,
+        or None where its address is only known once it runs (e.g. tcp on an ephemeral port).
+        A builder uses it to hand peers each other's handles and start them all in one
+        `spawn_all`; calls through it before the actor serves fail as calls to a dead actor."""
+        address = self._address_ahead(name)
+        return None if address is None else ActorHandle(name, address, _check_class(cls))
+
+    def _address_ahead(self, name: str) -> str | None:
+        return None
+
     def pid(self, name: str) -> int | None:
         """The current OS pid of actor `name`."""
         return self._record(name).pid
