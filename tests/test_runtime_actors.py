@@ -180,6 +180,27 @@ def test_spawn_all_starts_a_group_and_names_a_failure(system):
                           dict(cls=BadInit, name="bad", restart=rt.Restart(intensity=0))])
 
 
+def test_handles_made_ahead_start_peers_in_one_group(system):
+    # Prepare: handles of two counters that do not exist yet, given to a relay's constructor
+    ahead = [system.handle_ahead(Counter, f"p{i}") for i in range(2)]
+    assert all(h is not None for h in ahead)
+    # Execute: the relay and its peers started as one group
+    hs = system.spawn_all([dict(cls=Relay, name="r", args=(ahead,)),
+                           *[dict(cls=Counter, name=f"p{i}", args=(100 * i,)) for i in range(2)]])
+    # Assert: the made-ahead handles are the spawned ones, and they reach the live actors
+    assert [(h.name, h.address, h.cls) for h in ahead] == \
+        [(h.name, h.address, h.cls) for h in hs[1:]]
+    assert rt.get(hs[0].fan_out.remote(1), timeout=10) == [1, 101]
+
+
+def test_handle_ahead_is_none_where_the_address_is_only_known_later(tmp_path):
+    # tcp on ephemeral ports: an actor's address exists once it has bound (negative control)
+    with rt.init(tmp_path / "run", mode="process", transport="tcp") as s:
+        assert s.handle_ahead(Counter, "c0") is None
+        h = s.spawn(Counter, name="c0", args=(1,))
+        assert h.address.startswith("tcp://") and rt.get(h.add.remote(1), timeout=10) == 2
+
+
 def test_actor_table_is_json_with_one_actor_per_line(tmp_path):
     # Prepare
     from fedhub.runtime.runlog import RunLog
