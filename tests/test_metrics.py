@@ -213,3 +213,28 @@ def test_stage_at_fixed_schedule_and_auto():
         metrics.stage_at("schedule", 3, [])
     with pytest.raises(ValueError, match="stage mode"):
         metrics.stage_at("late", 3, [])
+
+
+def test_per_minibatch_ker_all_rows_at_once_equals_row_by_row_bit_for_bit():
+    # Prepare: draws with repeats, ties, zero |δ| rows and unresolved slots, many shapes
+    rng = np.random.default_rng(7)
+    vectorised = 0
+    for _ in range(400):
+        n, b, r = int(rng.integers(1, 200)), int(rng.choice([1, 2, 8, 16, 64, 140])), int(rng.integers(1, 30))
+        idx = rng.integers(0, n, (r, b))
+        td = np.round(rng.exponential(size=(r, b)), int(rng.integers(1, 4))) * (rng.random((r, b)) < 0.8)
+        kap, ok = rng.random(n) < 0.3, rng.random(n) < 0.8
+        p = float(rng.choice([0.01, 0.05, 0.2, 1.0]))
+        # Execute: both paths
+        fast = metrics.per_minibatch_terms(idx, td, kap, ok, p, path="rows")
+        slow = metrics.per_minibatch_terms(idx, td, kap, ok, p, path="loop")
+        if fast is None:  # a subset too large for the sequential sums: the loop answers
+            continue
+        vectorised += 1
+        # Assert: the same floats, not merely close
+        for a, c in zip(fast, slow, strict=True):
+            assert a.shape == c.shape and np.array_equal(a, c)
+    # Negative control: the comparison ran on most cases, not only on fallbacks
+    assert vectorised > 200
+    assert metrics.per_minibatch_terms(np.zeros((2, 256), np.int64), np.ones((2, 256)),
+                                       np.ones(1, bool), np.ones(1, bool), 0.05, path="rows") is None

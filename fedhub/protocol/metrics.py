@@ -186,6 +186,79 @@ def ker_ktc(indices, td_abs, kappa_all, p: float = 0.05, estimator: str = "per_m
         sub, td_sub = high_td_subset(idx.ravel()[keep], td.ravel()[keep], p=p, return_td=True)
         k_sub = kap[np.asarray(sub, np.int64)]
         return float(k_sub.mean() - base), ktc(k_sub, td_sub), int(len(sub))
+    kers, ktcs, sizes = per_minibatch_terms(idx, td, kap, ok, p)
+    if not len(kers):
+        return nan, nan, 0
+    kers = kers - base
+    return (float(np.mean(kers)), float(np.mean(ktcs)) if len(ktcs) else nan,
+            int(round(float(np.mean(sizes)))))
+
+
+#: Subsets of at most this many transitions are summed in draw order by the vectorised path
+#: (numpy sums 8 or more elements pairwise, so larger ones take the row-by-row path, whose sums
+#: are numpy's own: both paths give the same floats bit for bit, tests/test_metrics.py).
+_SEQUENTIAL_SUM_MAX = 7
+
+
+def per_minibatch_terms(idx, td, kap, ok, p, path: str = "auto"):
+    """Per minibatch (row of `idx` [R, b], scored `td`) with a resolved draw (`ok` by slot):
+    P(κ=1 | T_p), KTC where T_p carries TD mass, and |T_p|, as three arrays in row order.
+
+    `path`: "rows" computes all rows at once (None where a subset is too large for its
+    sequential sums, see `_SEQUENTIAL_SUM_MAX`), "loop" one row after another with
+    `high_td_subset` and `ktc`, "auto" the first that answers; all give the same floats."""
+    if path not in ("auto", "rows", "loop"):
+        raise ValueError(f"path must be 'auto', 'rows' or 'loop', got {path!r}")
+    out = None if path == "loop" else _all_rows(idx, td, kap, ok, p)
+    if out is None and path != "rows":
+        out = _row_by_row(idx, td, kap, ok, p)
+    return out
+
+
+def _all_rows(idx, td, kap, ok, p):
+    """`per_minibatch_terms` over all rows at once, or None (see there)."""
+    n_rows, width = idx.shape
+    if 0.0 < p <= 1.0 and math.ceil(p * width - 1e-9) > _SEQUENTIAL_SUM_MAX:
+        return None  # even the distinct draws of a full row could make T_p too large
+    flat_i = np.asarray(idx, np.int64).ravel()
+    keep = ok[flat_i]
+    row = np.repeat(np.arange(n_rows, dtype=np.int64), width)[keep]
+    slot, score_in = flat_i[keep], td.ravel()[keep]
+    if slot.size == 0:
+        return np.empty(0), np.empty(0), np.empty(0, np.int64)
+    if not np.isfinite(score_in).all() or (score_in < 0).any():
+        raise ValueError("td_abs must be finite and >= 0 (absolute TD errors)")
+    if not (0.0 < p <= 1.0):
+        raise ValueError(f"p is a fraction in (0, 1] (5 % is p=0.05), got {p!r}")
+    # One (row, slot) key per distinct transition of a minibatch; its score is the mean of its
+    # draws' |δ|, summed in draw order as `high_td_subset` does row by row.
+    key = row * (int(flat_i.max()) + 1) + slot
+    distinct, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    score = np.bincount(inverse, weights=score_in, minlength=distinct.size) / counts
+    d_row, d_slot = distinct // (int(flat_i.max()) + 1), distinct % (int(flat_i.max()) + 1)
+    n_distinct = np.bincount(d_row, minlength=n_rows)
+    n_keep = np.maximum(1, np.ceil(p * n_distinct - 1e-9)).astype(np.int64)
+    present = n_distinct > 0
+    if n_keep[present].max() > _SEQUENTIAL_SUM_MAX:
+        return None
+    # Within each row: decreasing score, ties to the lower slot; the first n_keep are T_p.
+    order = np.lexsort((d_slot, -score, d_row))
+    o_row = d_row[order]
+    starts = np.concatenate(([0], np.cumsum(n_distinct)[:-1]))
+    rank = np.arange(order.size) - starts[o_row]
+    chosen = order[rank < n_keep[o_row]]
+    c_row, c_td = d_row[chosen], score[chosen]
+    c_key = kap[d_slot[chosen]]
+    sizes = n_keep[present]
+    kers = np.bincount(c_row, weights=c_key.astype(np.float64), minlength=n_rows)[present] / sizes
+    mass = np.bincount(c_row, weights=c_td, minlength=n_rows)[present]
+    key_mass = np.bincount(c_row, weights=np.where(c_key, c_td, 0.0), minlength=n_rows)[present]
+    pos = mass > 0
+    return kers, key_mass[pos] / mass[pos], sizes
+
+
+def _row_by_row(idx, td, kap, ok, p):
+    """`per_minibatch_terms`, one minibatch after another (`high_td_subset`, `ktc`)."""
     kers, ktcs, sizes = [], [], []
     for row_i, row_td in zip(idx, td, strict=True):
         keep = ok[np.asarray(row_i, np.int64)]
@@ -193,15 +266,12 @@ def ker_ktc(indices, td_abs, kappa_all, p: float = 0.05, estimator: str = "per_m
             continue
         sub, td_sub = high_td_subset(row_i[keep], row_td[keep], p=p, return_td=True)
         k_sub = kap[np.asarray(sub, np.int64)]
-        kers.append(float(k_sub.mean()) - base)
+        kers.append(float(k_sub.mean()))
         v = ktc(k_sub, td_sub)
         if math.isfinite(v):
             ktcs.append(v)
         sizes.append(len(sub))
-    if not kers:
-        return nan, nan, 0
-    return (float(np.mean(kers)), float(np.mean(ktcs)) if ktcs else nan,
-            int(round(float(np.mean(sizes)))))
+    return np.asarray(kers), np.asarray(ktcs), np.asarray(sizes, np.int64)
 
 
 def success_rate(outcomes) -> float:
