@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +91,31 @@ def test_ray_mode_runtime_api(system, tmp_path):
     # Negative control: a constructor that raises is a SpawnError, not a hang.
     with pytest.raises(rt.SpawnError, match="BadInit|failed to start"):
         system.spawn(BadInit, name="bad", restart=rt.Restart(intensity=0))
+
+
+def test_ray_each_kill_is_one_death_and_one_restart_with_fresh_probes(system):
+    # Prepare: an actor restarted by policy; the watcher probes a restarting actor afresh every
+    # 50 ms (several probes out at once), and none of them may count as a death of its own.
+    c = system.spawn(Counter, name="c0", restart=rt.Restart(intensity=100, period=60))
+    with system.subscribe(["actor_died", "actor_restarted", "actor_gave_up"]) as events:
+        for i in range(3):
+            # Execute: SIGKILL from outside, three times
+            old = system.pid("c0")
+            os.kill(old, signal.SIGKILL)
+            back = events.wait_for("actor_restarted", timeout=120, name="c0")
+            assert back["pid"] != old and back["restarts"] == i + 1
+            assert rt.retry(lambda: c.add.remote(1), timeout=60) == 1  # a fresh incarnation
+        # Assert: past the held probes' failures, still three deaths, the actor alive
+        time.sleep(3.0)
+        seen = []
+        while True:
+            try:
+                seen.append(events.get(timeout=0.1)["kind"])
+            except rt.GetTimeout:
+                break
+    rows = {r["name"]: r for r in system.actors()}
+    assert rows["c0"]["state"] == "alive" and rows["c0"]["restarts"] == 3
+    assert "actor_died" not in seen and "actor_gave_up" not in seen  # nothing after the third
 
 
 def test_ray_frozen_actor_is_detected_killed_and_restarted(system):

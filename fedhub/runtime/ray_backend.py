@@ -62,6 +62,7 @@ from fedhub.runtime.supervisor import proc_state
 from fedhub.runtime.system import Restart, System
 
 _CLOSE_WAIT_S = 5.0  # close(): how long a restarting actor may take to report back
+_RESTART_PROBE_S = 0.05  # how often a restarting actor is probed afresh
 _open_system: RaySystem | None = None
 
 # ---------------------------------------------------------------------------------------------
@@ -229,40 +230,61 @@ class RaySystem(System):
 
     def _watch_loop(self) -> None:
         ray = self.ray
-        probes: dict = {}  # ObjectRef -> record name (None: the event sink)
+        # ObjectRef -> (record name, restarts of the record when sent, sent while restarting);
+        # None: the event sink's take.
+        probes: dict = {}
         sent: dict[str, float] = {}
         limit = self.heartbeat_interval * self.heartbeat_liveness
         last_pass = time.monotonic()
         while not self._stop.wait(0.02):
             now = time.monotonic()
+            # Names with a probe out that was sent to a live actor (the ones judged for
+            # liveness; a probe left over from a restart neither delays nor condemns).
+            waiting = {p[0] for p in probes.values() if p is not None and not p[2]}
             if now - last_pass > self.heartbeat_interval * 1.5 + 0.25:
                 # The watcher itself was stalled: what it did not watch it does not judge.
                 for name in list(sent):
-                    if name in probes.values():
+                    if name in waiting:
                         sent[name] = now
             last_pass = now
-            self._judge_probes(probes, sent, now, limit)
+            self._judge_probes(waiting, sent, now, limit)
             if None not in probes.values():
                 probes[self._sink.take.remote()] = None
             with self._lock:
                 for name, actor in self._actors.items():
                     rec = self._records[name]
-                    if rec.state in ("alive", "restarting") and name not in probes.values() \
-                            and now - sent.get(name, 0.0) >= self.heartbeat_interval:
-                        probes[actor._fedhub_info.remote()] = name
+                    # A live actor has one probe out at a time. A restarting one gets a fresh
+                    # probe every _RESTART_PROBE_S: Ray holds a call sent before the actor is
+                    # back and fails it ~2 s later, while a call sent after it is back is
+                    # answered at once (measured: back after 0.35-0.98 s, docs/benchmarks.md).
+                    if rec.state == "alive":
+                        due = name not in waiting and \
+                            now - sent.get(name, 0.0) >= self.heartbeat_interval
+                    elif rec.state == "restarting":
+                        due = now - sent.get(name, 0.0) >= _RESTART_PROBE_S
+                    else:
+                        due = False
+                    if due:
+                        probes[actor._fedhub_info.remote()] = (name, rec.restarts,
+                                                               rec.state == "restarting")
                         sent[name] = now
+                restarting = any(r.state == "restarting" for r in self._records.values())
             ready, _ = ray.wait(list(probes), num_returns=len(probes),
-                                timeout=self.heartbeat_interval)
+                                timeout=_RESTART_PROBE_S if restarting else self.heartbeat_interval)
             changed = False
             for ref in ready:
-                name = probes.pop(ref)
-                if name is None:
+                probe = probes.pop(ref)
+                if probe is None:
                     self._take_events(ref)
                     continue
+                name, restarts, while_restarting = probe
                 try:
                     info = ray.get(ref)
                 except unavailable_errors(ray) as exc:
-                    changed |= self._on_death(name, exc, permanent=False)
+                    # Only a probe sent to the live incarnation tells of its death: one sent
+                    # while it restarted, or to an incarnation since replaced, is stale.
+                    if not while_restarting and restarts == self._records[name].restarts:
+                        changed |= self._on_death(name, exc, permanent=False)
                 except ray.exceptions.RayActorError as exc:
                     changed |= self._on_death(name, exc, permanent=True)
                 except Exception:
@@ -272,11 +294,11 @@ class RaySystem(System):
             if changed:
                 self._write_table()
 
-    def _judge_probes(self, probes: dict, sent: dict, now: float, limit: float) -> None:
+    def _judge_probes(self, waiting: set, sent: dict, now: float, limit: float) -> None:
         """A probe unanswered for `limit` s (interval x liveness) is a frozen actor, unless its
         process is on this node and still gains CPU time (busy in a call holding the GIL, as
-        in process mode): then it is left alone. Frozen: killed, and restarted by policy."""
-        waiting = set(probes.values())
+        in process mode): then it is left alone. Frozen: killed, and restarted by policy.
+        `waiting`: the names with a probe out."""
         for name, since in sent.items():
             if name not in waiting or now - since <= limit:
                 continue
