@@ -288,19 +288,23 @@ class RayClient(pending.PendingCalls):
         """Block until `name` serves again after a death; ActorDiedError if it is gone for good."""
         import ray
 
+        # Ray holds a call sent while the actor restarts and fails it ~2 s later, but answers
+        # one sent once it is back at once: ask afresh, briefly at first, longer when busy.
+        patience = 0.1
         while True:
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
                 raise GetTimeout(f"actor {name!r} did not come back in time")
+            wait = patience if left is None else min(patience, left)
             try:
-                ray.get(self.actor(name)._fedhub_info.remote(), timeout=left)
+                ray.get(self.actor(name)._fedhub_info.remote(), timeout=wait)
                 return
             except unavailable_errors(ray):
                 time.sleep(0.05)  # restarting: ask again
             except ray.exceptions.RayActorError:
                 raise ActorGaveUp(name) from None
             except ray.exceptions.GetTimeoutError:
-                raise GetTimeout(f"actor {name!r} did not come back in time") from None
+                patience = min(2 * patience, 1.0)  # held (restarting) or busy: ask afresh
 
     def close(self) -> None:
         with self.lock:
