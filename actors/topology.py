@@ -71,7 +71,7 @@ def placement(system, cfg, cluster: int | None) -> dict:
     return out
 
 
-def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
+def build(system, cfg, run_dir: str | None) -> Topology:
     """Spawn the whole topology of `cfg` (a `fedhub.config.Config`, or its `model_dump()`) on
     `system` and connect it. Sections cross to the actors as `model_dump()` plain data and each
     constructor rebuilds its model (`config.section_of`): the codec carries no pickle.
@@ -79,7 +79,7 @@ def build(system, cfg, run_dir: str | None, timeout: float = 120.0) -> Topology:
     Where the mode knows an actor's address before it runs (`System.handle_ahead`: ipc, local,
     ray), every actor starts in one `spawn_all`, with its peers' handles as constructor
     arguments (no constructor calls a peer); otherwise (tcp) in three groups: explorers and
-    learners, the cluster heads, the server. `timeout` is kept for callers; unused."""
+    learners, the cluster heads, the server."""
     from fedhub import config
     from fedhub import runtime as rt
 

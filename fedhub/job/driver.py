@@ -238,7 +238,7 @@ class Driver:
                     mode=self.cfg.runtime.mode, rounds=self.rounds,
                     resumed_from=None if src is None else str(src.relative_to(self.run_dir)),
                     **_what(self.cfg))
-        self.topo = topology.build(system, self.cfg, str(self.run_dir), timeout=self.timeout)
+        self.topo = topology.build(system, self.cfg, str(self.run_dir))
         status = self.ask(lambda: self.topo.global_server.status.remote())
         self.first = int(status["completed"]) + 1
         # Rows after the state we continue from are produced again (truncated); the rows of the

@@ -276,7 +276,7 @@ def main() -> int:
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="fedhub-scale-") as d, \
             driver.init_system(Path(d), cfg) as system:
-        topo = topology.build(system, cfg, None, timeout=args.timeout)
+        topo = topology.build(system, cfg, None)
         startup_s = time.perf_counter() - t_start
         print(json.dumps({"phase": "started", "uavs": uavs, "startup_s": round(startup_s, 1),
                           "processes": len(system.actors())}), flush=True)  # partial figures
