@@ -98,10 +98,12 @@ class RaySystem(System):
         if self.owns_ray:
             env = {k: os.environ.get(k, "1") for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                        "MKL_NUM_THREADS")}
-            # No `preload` here (unlike the forkserver): Ray starts a fresh worker for every
-            # actor and every restart, so a module imported by every worker is only paid for
-            # again by each, also by those that never need it (torch: ~1.5 CPU-s per worker;
-            # a restart takes Ray's ~2 s either way, measured in docs/benchmarks.md).
+            # No `preload` here (unlike the forkserver): every actor and every restart gets a
+            # worker process of its own (started for it, or idle since shortly before), so a
+            # module imported by every worker is paid for by each, also by those that never
+            # need it (torch: ~1.5 CPU-s per worker, ~3.5 s of smoke's start-up on 2 cores;
+            # restarts measured 0.14-1.79 s without it, 0.72-1.65 s with torch preloaded:
+            # docs/benchmarks.md, "Ray mode on a quiet box").
             kw = dict(namespace=self.namespace, include_dashboard=False, log_to_driver=False,
                       runtime_env={"env_vars": env})
             if ray_address is None:
