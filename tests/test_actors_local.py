@@ -327,3 +327,26 @@ def test_server_energy_totals_and_test_evaluation_round_trip_their_state():
     np.testing.assert_array_equal(e2.residual(3.0), [[3.0, 2.0, 1.0], [0.0, 3.0, 3.0]])
     assert ev2.evals == [(9, 0.25)] and ev2.random_baseline == 0.0 and ev2.references is None
     assert ev2.stage(10) == ev.stage(10)
+
+
+@pytest.mark.parametrize("world", [
+    [],                                                           # pd_chem (smoke)
+    ["env.name=sd_fire"],
+    ["env.name=gymnasium:make", "env.params={id: CartPole-v1}", "env.success=return>=475",
+     "topology.explorer_uavs=4", "topology.envs_per_explorer=2"],
+    ["env.name=mpe2.simple_spread_v4:parallel_env",
+     "env.params={N: 3, max_cycles: 25, continuous_actions: false}",
+     "topology.explorer_uavs=6", "topology.envs_per_explorer=2", "topology.uavs_per_cluster=6",
+     "protocol.K=4", "protocol.eval_uavs=3"],
+])
+def test_the_builder_knows_the_spec_each_explorer_reports(tmp_path, world):
+    # Prepare / Execute: the topology built from the config alone (no probe explorer first)
+    from fedhub import runtime as rt
+    from fedhub.actors import topology
+
+    cfg = _cfg(*world)
+    with rt.init(str(tmp_path), mode="local") as system:
+        topo = topology.build(system, cfg, None)
+        reported = [rt.get(e.spec.remote(), timeout=10) for es in topo.explorers for e in es]
+    # Assert: the spec the cluster heads and learners were built with is every explorer's
+    assert reported and all(r == topo.spec for r in reported)
