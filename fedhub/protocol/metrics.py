@@ -232,10 +232,11 @@ def _all_rows(idx, td, kap, ok, p):
         raise ValueError(f"p is a fraction in (0, 1] (5 % is p=0.05), got {p!r}")
     # One (row, slot) key per distinct transition of a minibatch; its score is the mean of its
     # draws' |δ|, summed in draw order as `high_td_subset` does row by row.
-    key = row * (int(flat_i.max()) + 1) + slot
+    stride = int(flat_i.max()) + 1
+    key = row * stride + slot
     distinct, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     score = np.bincount(inverse, weights=score_in, minlength=distinct.size) / counts
-    d_row, d_slot = distinct // (int(flat_i.max()) + 1), distinct % (int(flat_i.max()) + 1)
+    d_row, d_slot = np.divmod(distinct, stride)
     n_distinct = np.bincount(d_row, minlength=n_rows)
     n_keep = np.maximum(1, np.ceil(p * n_distinct - 1e-9)).astype(np.int64)
     present = n_distinct > 0
