@@ -82,8 +82,7 @@ class RaySystem(System):
     def __init__(self, run_dir, *, ray_address: str | None = None, num_cpus: int | None = None,
                  heartbeat_interval: float = 0.5, heartbeat_liveness: int = 6,
                  start_timeout: float = 120.0, threads_per_actor: int = 1,
-                 namespace: str | None = None, preload: tuple[str, ...] | list[str] = (),
-                 **_process_options):
+                 namespace: str | None = None, **_process_options):
         ray = require_ray()
         super().__init__(run_dir)
         self.ray = ray
@@ -252,9 +251,11 @@ class RaySystem(System):
             self._judge_probes(waiting, sent, now, limit)
             if None not in probes.values():
                 probes[self._sink.take.remote()] = None
+            restarting = False
             with self._lock:
                 for name, actor in self._actors.items():
                     rec = self._records[name]
+                    restarting |= rec.state == "restarting"
                     # A live actor has one probe out at a time. A restarting one gets a fresh
                     # probe every _RESTART_PROBE_S: Ray holds a call sent before the actor is
                     # back and fails it ~2 s later, while a call sent after it is back is
@@ -270,7 +271,6 @@ class RaySystem(System):
                         probes[actor._fedhub_info.remote()] = (name, rec.restarts,
                                                                rec.state == "restarting")
                         sent[name] = now
-                restarting = any(r.state == "restarting" for r in self._records.values())
             ready, _ = ray.wait(list(probes), num_returns=len(probes),
                                 timeout=_RESTART_PROBE_S if restarting else self.heartbeat_interval)
             changed = False
