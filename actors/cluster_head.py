@@ -39,6 +39,7 @@ from fedhub.config import Config, section_of
 from fedhub.journal import rundir
 from fedhub.protocol import rules
 from fedhub.protocol.rules import shares
+from fedhub.rl import optstate
 from fedhub.runtime import emit, gather
 
 _TAG_SAMPLE = 0x5A
@@ -62,13 +63,15 @@ class RequestRefused(ValueError):
     different request for a round already answered."""
 
 
-def request_digest(plan: dict, theta: dict, target: dict, eps: float, beta: float) -> bytes:
-    """sha256 of a whole `run_round` request: the plan, θ, the target, ε and β."""
+def request_digest(plan: dict, theta: dict, target: dict, eps: float, beta: float,
+                   moments: dict | None = None) -> bytes:
+    """sha256 of a whole `run_round` request: the plan, θ, the target, the optimiser state
+    (when there is one), ε and β."""
     import hashlib
     import json
 
     h = hashlib.sha256(json.dumps(plan, sort_keys=True, default=str).encode())
-    for params in (theta, target):
+    for params in (theta, target) if moments is None else (theta, target, moments):
         for k in sorted(params):
             a = np.ascontiguousarray(params[k])
             h.update(k.encode())
@@ -188,9 +191,10 @@ class ClusterHead:
         return table, ep, events
 
     def run_round(self, plan: dict, theta: dict, target: dict, eps: float, beta: float,
-                  epoch: int = 0) -> dict:
+                  epoch: int = 0, moments: dict | None = None) -> dict:
         """One EC-HFRL round of this cluster (plan: a `RoundPlan` message); returns a
-        `ClusterRound` message. `epoch`: the calling server incarnation's fencing token.
+        `ClusterRound` message. `epoch`: the calling server incarnation's fencing token;
+        `moments`: the round's optimiser state (`dqn.optimizer_state: federated`).
 
         Idempotent by the whole request: asked again for the round it answered last with the
         same request (round, plan, θ, target, ε, β), it answers the same. Refused (`RequestRefused`,
@@ -199,14 +203,18 @@ class ClusterHead:
         same incarnation. A newer incarnation may ask for an older round (it restored an older
         state): the round is rebuilt from the log, never collected again."""
         msg = RoundPlan.from_wire(plan)
-        digest = request_digest(plan, theta, target, eps, beta)
+        if (moments is not None) != (self.cfg.dqn.optimizer_state == "federated"):
+            raise ValueError(f"cluster head {self.cluster}: dqn.optimizer_state is "
+                             f"{self.cfg.dqn.optimizer_state}, the request "
+                             f"{'carries' if moments is not None else 'lacks'} an optimiser state")
+        digest = request_digest(plan, theta, target, eps, beta, moments)
         if self._last is not None and self._last[0] == msg.round == self.store.last_round \
                 and self._last[2] == digest and int(epoch) >= self.epoch_seen:
             self.epoch_seen = int(epoch)
             return self._last[1]
         self._fence(msg.round, digest, int(epoch))
         try:
-            return self._round(msg, theta, target, eps, beta)
+            return self._round(msg, theta, target, eps, beta, moments)
         except BaseException:
             # A round that failed (a learner that could not be reached) is run again from the
             # log: its logged transitions become pending again, nothing is counted twice.
@@ -240,7 +248,8 @@ class ClusterHead:
         self.epoch_seen = epoch
         self._digest = digest
 
-    def _round(self, msg, theta: dict, target: dict, eps: float, beta: float) -> dict:
+    def _round(self, msg, theta: dict, target: dict, eps: float, beta: float,
+               moments: dict | None) -> dict:
         plan, t = msg.cluster_plan(), msg.round
         self.ledger.clear_round(t, self.cluster)
         self.retries = []
@@ -250,8 +259,8 @@ class ClusterHead:
             self._last = None
         used, slots = self._experience(t, plan, theta, target, eps, events)
         learned = len(self.buffer) >= max(1, self.cfg.protocol.learn_starts)
-        out = self._learn(t, plan, theta, target, beta, events) if learned else {
-            "model": None, "ucr": None, "td_loss": None,
+        out = self._learn(t, plan, theta, target, beta, events, moments) if learned else {
+            "model": None, "moments": None, "ucr": None, "td_loss": None,
             "agg_parts": {"agg_ch": 0.0, "agg_server": 0.0},
             "indices": np.zeros((0, self.draws), np.int64),
             "td_abs": np.zeros((0, self.draws), np.float32)}
@@ -275,7 +284,7 @@ class ClusterHead:
             energy={**{k: float(v) for k, v in self.ledger.round_terms(t, self.cluster).items()},
                     **out["agg_parts"]},
             uav_energy=np.asarray(uav_energy, np.float64), events=events,
-            retries=list(self.retries)).to_wire()
+            retries=list(self.retries), moments=out["moments"]).to_wire()
         self._last = (t, reply, self._digest)
         return reply
 
@@ -303,9 +312,10 @@ class ClusterHead:
         return used, slots
 
     def _learn(self, t: int, plan, theta: dict, target: dict, beta: float,
-               events: list[dict]) -> dict:
-        """The K minibatches of b, the K local updates on the Learner processes, the cluster
-        model, and the learning energy into the ledger."""
+               events: list[dict], moments: dict | None = None) -> dict:
+        """The K minibatches of b, the K local updates on the Learner processes (from the
+        round's optimiser state, if any), the cluster model (and moments), and the learning
+        energy into the ledger."""
         from fedhub.protocol import metrics
         from fedhub.rl import schedules
 
@@ -327,27 +337,32 @@ class ClusterHead:
         for h, lo, hi in zip(self.learners[:len(bounds) - 1], bounds[:-1], bounds[1:], strict=True):
             data = {c: v[lo:hi] for c, v in cols.items()}
             req = UpdateRequest(theta, target, data, is_weights[lo:hi], lr, prox_mu,
-                                batches=per).to_wire()
+                                batches=per, moments=moments).to_wire()
             calls.append(lambda h=h, req=req: h.update.remote(req))
         replies = [LocalUpdates.from_wire(r) for r in self._gather(calls, "learner", t)]
         stacked = {k: np.concatenate([r.params[k] for r in replies]) for k in theta}
+        kept = None if moments is None else {
+            k: np.concatenate([r.moments[k] for r in replies]) for k in optstate.moments(moments)}
         loss = np.concatenate([r.loss for r in replies])
-        model = self._aggregate(t, theta, stacked, indices, learners, events)
+        model, model_moments = self._aggregate(t, theta, stacked, indices, learners, events, kept)
         # Each logical learner's share of its Learner process's measured compute time.
         seconds = np.concatenate([np.full(hi - lo, r.compute_s / max(1, hi - lo))
                                   for r, lo, hi in zip(replies, bounds[:-1], bounds[1:],
                                                        strict=True)])
         agg_parts = self.learning_energy.add_round(self.ledger, t, self.cluster, learners,
-                                                   plan.cluster_head, theta, seconds)
-        return {"model": model, "ucr": float(metrics.ucr(indices)),
+                                                   plan.cluster_head, theta, seconds,
+                                                   carried=optstate.moments(moments or {}))
+        return {"model": model, "moments": model_moments, "ucr": float(metrics.ucr(indices)),
                 "td_loss": float(np.mean(loss)), "agg_parts": agg_parts, "indices": indices,
                 "td_abs": np.concatenate([r.td_abs for r in replies])}
 
     def _aggregate(self, t: int, theta: dict, stacked: dict, indices: np.ndarray,
-                   learners: list[int], events: list[dict]) -> dict | None:
-        """The cluster model from the K local updates: the update check, then the cluster's
-        strategy (`aggregation.cluster`), each learner weighted by the transitions it trained
-        on (its minibatch, b). Rejected updates become `update_rejected` events."""
+                   learners: list[int], events: list[dict],
+                   moments: dict | None = None) -> tuple[dict | None, dict | None]:
+        """The cluster model (and the accepted learners' averaged optimiser moments, given
+        theirs) from the K local updates: the update check, then the cluster's strategy
+        (`aggregation.cluster`), each learner weighted by the transitions it trained on (its
+        minibatch, b). Rejected updates become `update_rejected` events."""
         from fedhub.rl import strategies
 
         for f in rundir.read_faults(self.run_dir):  # fault injection: a Byzantine learner
@@ -363,12 +378,13 @@ class ClusterHead:
                                "uav": int(learners[bz.index])})
         weights = np.full(len(learners), indices.shape[1], np.float64)
         out = self.aggregator.aggregate(t, theta, stacked, weights,
-                                        names=[f"cluster {self.cluster} UAV {u}" for u in learners])
+                                        names=[f"cluster {self.cluster} UAV {u}" for u in learners],
+                                        moments=moments)
         for r in out.rejected:
             events.append({"kind": "update_rejected", "round": t, "level": "learner",
                            "cluster": self.cluster, "uav": int(learners[r["index"]]),
                            "reason": r["reason"], "norm": r["norm"], "threshold": r["threshold"]})
-        return out.params
+        return out.params, out.moments
 
     def _insert_td(self, table: dict, theta: dict, target: dict, t: int):
         """|δ| of the new transitions under the round's θ (replay.insert_priority = td, PER only;

@@ -9,7 +9,8 @@ broadcast θ_t to the cluster heads (they run in parallel), θ_{t+1} = the globa
 It returns the round's metrics rows; the driver (`fedhub.job.driver`) writes them to the run dir.
 
 Recovery (docs/reliability.md): at the end of every round the server commits its whole state
-(θ, target, LEACH history, energy totals, evaluations and the round's result) to `state/` in
+(θ, target, the federated optimiser state if any, LEACH history, energy totals, evaluations and
+the round's result) to `state/` in
 the run dir, atomically and fsynced. Its constructor restores the newest complete commit (or
 checkpoint), so a restarted server, or a resumed run, continues after the last committed round;
 asked again for the round it committed last, it answers with the same result.
@@ -28,6 +29,7 @@ from fedhub.config import Config, section_of
 from fedhub.journal import rundir
 from fedhub.protocol import rules
 from fedhub.protocol.energy import EnergyTotals
+from fedhub.rl import optstate
 from fedhub.runtime import gather
 
 _TAG_INIT = 0x17
@@ -54,6 +56,10 @@ class GlobalServer:
         self.theta = dqn.init_params(int(spec["obs_dim"]), int(spec["n_actions"]),
                                      cfg.dqn.hidden, seed, dueling=cfg.dqn.dueling)
         self.target = {k: v.copy() for k, v in self.theta.items()}
+        # `dqn.optimizer_state: federated`: the learners' Adam state travels and is committed
+        # with θ (`fedhub.rl.optstate`); None: every local update starts Adam fresh.
+        self.moments = (optstate.fresh(self.theta) if cfg.dqn.optimizer_state == "federated"
+                        else None)
         self.aggregator = aggregator(cfg, "global")
         self.cluster_heads: list = list(cluster_heads or [])
         self.testing = TestEvaluation(cfg)  # test success, reference controllers, κ's stage
@@ -111,7 +117,7 @@ class GlobalServer:
         if t != self.completed + 1:
             raise ValueError(f"round {t} asked, but the server's last completed round is "
                              f"{self.completed}: rounds run in order")
-        before = (self.theta, self.target, rundir.finite(self.state_dict()))
+        before = (self.theta, self.target, rundir.finite(self.state_dict()), self.moments)
         strategy_before = self.aggregator.strategy.state_dict()
         try:
             return self._round(t)
@@ -128,10 +134,10 @@ class GlobalServer:
                     if self.scheduler.energy_aware else None)
         plans = self.scheduler.plan(t, residual_energy=residual)
         eps, beta = self.epsilon(t), self.beta(t)
-        theta, target = self.theta, self.target
+        theta, target, moments = self.theta, self.target, self.moments
         timeout = cfg.runtime.call_timeout_s
         calls = [(lambda h=h, pl=pl: h.run_round.remote(RoundPlan.of(pl).to_wire(), theta, target,
-                                                         eps, beta, self.epoch))
+                                                         eps, beta, self.epoch, moments))
                  for h, pl in zip(self.cluster_heads, plans, strict=True)]
         attempts = cfg.runtime.retry_attempts
         results = [ClusterRound.from_wire(r) for r in gather(calls, timeout, attempts)]
@@ -150,7 +156,7 @@ class GlobalServer:
         learned = [res for res in results if res.model is not None]
         models = [res.model for res in learned]
         if models:
-            self.theta = self._aggregate(t, learned, events)
+            self.theta, self.moments = self._aggregate(t, learned, events)
         if rules.is_sync_round(t, p.target_sync):
             self.target = {k: v.copy() for k, v in self.theta.items()}
         now = time.time()
@@ -188,12 +194,15 @@ class GlobalServer:
         if self.run_dir is not None and self.cfg.replay.log_experience:
             rundir.commit_state(self.run_dir, self.theta, self.target,
                                 rundir.finite(self.state_dict()),
-                                strategy=self.aggregator.strategy.state_dict())
+                                strategy=self.aggregator.strategy.state_dict(),
+                                moments=self.moments)
 
-    def _aggregate(self, t: int, learned: list, events: list[dict]) -> dict:
-        """θ_{t+1} from the cluster models: the update check, then the global strategy
-        (`aggregation.global`), each cluster weighted by the transitions it delivered this
-        round (B unless it fell short). θ stays θ_t when every model is rejected."""
+    def _aggregate(self, t: int, learned: list, events: list[dict]) -> tuple[dict, dict | None]:
+        """θ_{t+1} (and the optimiser state, when federated) from the cluster models: the
+        update check, then the global strategy (`aggregation.global`), each cluster weighted by
+        the transitions it delivered this round (B unless it fell short); the accepted
+        clusters' moments are averaged with the same weights and the step count advances by
+        local_steps. θ and the state stay as they were when every model is rejected."""
         from fedhub.rl import strategies
 
         models = [res.model for res in learned]
@@ -204,14 +213,22 @@ class GlobalServer:
                     models[i] = strategies.corrupt(models[i], self.theta, bz.mode, bz.factor)
                     events.append({"kind": "fault_injected", "action": "byzantine", "round": t,
                                    **bz.to_dict(), "cluster": res.cluster})
+        federated = self.moments is not None
+        if federated and any(res.moments is None for res in learned):
+            raise ValueError(f"round {t}: a cluster model came without its optimiser moments")
         out = self.aggregator.aggregate(t, self.theta, models,
                                         [res.budget_used for res in learned],
-                                        names=[f"cluster {res.cluster}" for res in learned])
+                                        names=[f"cluster {res.cluster}" for res in learned],
+                                        moments=[res.moments for res in learned] if federated else None)
         for r in out.rejected:
             events.append({"kind": "update_rejected", "round": t, "level": "cluster",
                            "cluster": learned[r["index"]].cluster, "reason": r["reason"],
                            "norm": r["norm"], "threshold": r["threshold"]})
-        return self.theta if out.params is None else out.params
+        if out.params is None:
+            return self.theta, self.moments
+        moments = (optstate.advanced(self.moments, out.moments, self.cfg.protocol.local_steps)
+                   if federated else None)
+        return out.params, moments
 
     # ---- checkpoints -----------------------------------------------------------------
 
@@ -227,7 +244,7 @@ class GlobalServer:
         """Write θ, the target and the server's state to `directory` (`rundir.write_global`:
         npz + JSON + manifest, atomic and fsynced, no pickle). Not on the wire (a path)."""
         rundir.write_global(directory, self.theta, self.target, rundir.finite(self.state_dict()),
-                            strategy=self.aggregator.strategy.state_dict())
+                            strategy=self.aggregator.strategy.state_dict(), moments=self.moments)
         return {"round": self.completed}
 
     def checkpoint(self, t: int, wall_time_s: float, keep: int = 2) -> dict:
@@ -240,21 +257,38 @@ class GlobalServer:
             raise ValueError(f"checkpoint of round {t} asked, the server holds round {self.completed}")
         d = rundir.write_checkpoint(self.run_dir, int(t), self.theta, self.target,
                                     rundir.finite(self.state_dict()), wall_time_s, keep,
-                                    strategy=self.aggregator.strategy.state_dict())
+                                    strategy=self.aggregator.strategy.state_dict(),
+                                    moments=self.moments)
         return {"round": self.completed, "dir": d.name}
 
     def _restore(self, directory: str) -> int:
         """Load what `_save` (or a commit) wrote; returns the last completed round. Not on the
         wire (a path)."""
-        self._load(*rundir.read_global(directory))
+        self._load(*rundir.read_global(directory), self._restored_moments(directory))
         self.aggregator.strategy.load_state_dict(rundir.read_strategy_state(directory))
         return self.completed
 
-    def _load(self, theta: dict, target: dict, state: dict) -> None:
+    def _restored_moments(self, directory: str) -> dict | None:
+        """The optimiser state a global-model folder holds, checked against this run's config
+        (a folder written under the other `dqn.optimizer_state` cannot be continued)."""
+        found = rundir.read_moments(directory) or None
+        if (found is not None) != (self.moments is not None):
+            raise rundir.RunDirError(
+                f"{directory}: written with dqn.optimizer_state "
+                f"{'federated' if found is not None else 'fresh'}, this run has "
+                f"{self.cfg.dqn.optimizer_state}: continue it with the config it was written with")
+        if found is not None:
+            try:
+                optstate.check(found, self.theta)
+            except ValueError as exc:
+                raise rundir.RunDirError(f"{directory}: {exc}") from None
+        return found
+
+    def _load(self, theta: dict, target: dict, state: dict, moments: dict | None) -> None:
         import copy
 
         state = copy.deepcopy(state)
-        self.theta, self.target = theta, target
+        self.theta, self.target, self.moments = theta, target, moments
         self.completed = int(state["completed"])
         self.testing.load_state_dict(state)
         self.energy.load_state_dict(state)

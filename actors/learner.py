@@ -2,8 +2,9 @@
 
 A cluster's K active learners are not K processes: the cluster head splits the K minibatches
 over a small pool of Learner processes, and each computes its share with the batched K-learner
-update (`fedhub.rl.dqn.BatchedLearner`). It holds no state across rounds, so any Learner of the
-pool can serve any share, and a restarted one is as good as the one that died.
+update (`fedhub.rl.dqn.BatchedLearner`). It holds no state across rounds (a federated optimiser
+state comes with the request), so any Learner of the pool can serve any share, and a restarted
+one is as good as the one that died.
 """
 
 from __future__ import annotations
@@ -58,10 +59,10 @@ class Learner:
         # this process, so time spent waiting for a core on a loaded host is not counted.
         t0 = time.process_time()
         res = self.learner.update(req.theta, req.target, req.data, req.weights, req.lr,
-                                  prox_mu=req.prox_mu, batches=req.batches)
+                                  prox_mu=req.prox_mu, batches=req.batches, moments=req.moments)
         spent = time.process_time() - t0
         self.calls += 1
-        return LocalUpdates(res.params, res.td_abs, res.loss, float(spent)).to_wire()
+        return LocalUpdates(res.params, res.td_abs, res.loss, float(spent), res.moments).to_wire()
 
     def td_abs(self, theta: dict, target: dict, data: dict) -> np.ndarray:
         """|δ| of transitions under the current networks (the KER/KTC diagnostics)."""

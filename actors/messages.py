@@ -101,6 +101,9 @@ class UpdateRequest(_Message):
     batches: int = 1
     """minibatches per learner in `data` (`protocol.minibatches`): 1, every local step on it, or
     local_steps, step s on the s-th b of the draws"""
+    moments: dict[str, np.ndarray] | None = None
+    """the round's optimiser state every learner starts from (`dqn.optimizer_state: federated`,
+    `fedhub.rl.optstate`); None: fresh"""
 
     def __post_init__(self):
         missing = [c for c in self.COLUMNS if c not in self.data]
@@ -125,6 +128,8 @@ class LocalUpdates(_Message):
     """each learner's loss before its step(s), averaged over its minibatches, [k]"""
     compute_s: float = 0.0
     """CPU seconds the Learner process spent on the k updates (E_train by measured time)"""
+    moments: dict[str, np.ndarray] | None = None
+    """each learner's optimiser moments after its last step, stacked [k, ...] (given a state)"""
 
 
 @dataclass
@@ -150,6 +155,9 @@ class ClusterRound(_Message):
     """this round's joules per UAV of the cluster"""
     events: list[dict] = field(default_factory=list)
     retries: list[dict] = field(default_factory=list)
+    moments: dict[str, np.ndarray] | None = None
+    """the accepted learners' optimiser moments averaged like the model (`dqn.optimizer_state:
+    federated`); None otherwise"""
 
     def row(self, *, K: int, b: int, explorers: list[int], t: float) -> dict[str, Any]:
         """The `metrics.jsonl` cluster row of this round (`fedhub.journal.rundir.ClusterRow`;

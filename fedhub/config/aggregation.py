@@ -77,3 +77,23 @@ class AggregationConfig(Section):
             raise RuleError("cluster.name", f"got {self.cluster.name!r}: a strategy with state "
                             "across rounds runs only at aggregation.global")
         return self
+
+
+def check_moments_averaged(cfg) -> None:
+    """`RuleError` unless both levels average their updates when the config federates the
+    optimiser state (`Config._moments_are_averaged` states the rule)."""
+    from fedhub.rl import strategies
+
+    if cfg.dqn.optimizer_state != "federated":
+        return
+    if cfg.dqn.optimizer != "adam":
+        raise RuleError("dqn.optimizer_state", f"federated carries Adam's moments across rounds; "
+                        f"dqn.optimizer {cfg.dqn.optimizer!r} has none (use optimizer: adam, or "
+                        f"optimizer_state: fresh)")
+    for level, sc in (("cluster", cfg.aggregation.cluster), ("global", cfg.aggregation.global_)):
+        if not strategies.resolve(sc.name).averages:
+            raise RuleError(f"aggregation.{level}.name",
+                            f"got {sc.name!r}, which does not average its updates; "
+                            "dqn.optimizer_state: federated averages the learners' Adam moments "
+                            "beside θ, so it needs an averaging strategy (fedavg, fedprox, "
+                            "fedadam, fedyogi, fedadagrad) or optimizer_state: fresh")

@@ -417,6 +417,17 @@ class Config(Section):
         return self
 
     @model_validator(mode="after")
+    def _moments_are_averaged(self) -> Config:
+        """`dqn.optimizer_state: federated` needs `dqn.optimizer: adam` (sgd keeps no state), and
+        as it averages the learners' Adam moments with the weights of their models, both levels'
+        strategies must average (`Strategy.averages`): a robust rule (median, trimmed mean,
+        Krum) protects θ, not moments averaged beside it."""
+        from fedhub.config import aggregation
+
+        aggregation.check_moments_averaged(self)
+        return self
+
+    @model_validator(mode="after")
     def _buffer_holds_the_rounds(self) -> Config:
         """`replay.capacity` ≥ `protocol.budget` (a round's experience fits) and
         `protocol.learn_starts` ≤ `replay.capacity` (else learning never starts)."""

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fedhub.rl import policy
+from fedhub.rl import optstate, policy
 from fedhub.rl.dqn_config import BACKENDS, OPTIMIZERS, DQNConfig  # noqa: F401 (re-exported)
 
 Params = dict[str, np.ndarray]
@@ -37,6 +37,7 @@ class UpdateResult(NamedTuple):
     params: Params  # stacked: every array has a leading axis K
     td_abs: np.ndarray  # float32 [K, b]: |δ| of each sampled transition under θ (before any step)
     loss: np.ndarray  # float32 [K]: each learner's IS-weighted TD loss under θ (before any step)
+    moments: Params | None = None  # stacked [K, ...] `m/<name>`, `v/<name>` after the last step
 
 
 def layer_sizes(obs_dim: int, n_actions: int, hidden) -> list[int]:
@@ -166,16 +167,23 @@ def forward_stacked(params: dict[str, torch.Tensor], x: torch.Tensor, n: int) ->
 class _Optimizer:
     """Adam / SGD over stacked tensors. Elementwise, so the K learners stay independent; the
     arithmetic mirrors torch.optim.Adam's single-tensor path so `loop_update` agrees to rounding.
-    State starts fresh every round: a local update is a short run from θ_t. (Easy to overlook:
-    with local_steps=1, fresh Adam's first step is lr·sign(g) per coordinate.)"""
+    State starts fresh every round (a local update is a short run from θ_t), or from the round's
+    federated state (`fedhub.rl.optstate`), the same for all K. (Easy to overlook: with
+    local_steps=1, fresh Adam's first step is lr·sign(g) per coordinate.)"""
 
-    def __init__(self, cfg: DQNConfig, params: list[torch.Tensor], lr: float | None = None):
+    def __init__(self, cfg: DQNConfig, params: list[torch.Tensor], lr: float | None = None,
+                 state: tuple[list, list, int] | None = None):
         self.cfg = cfg
         self.lr = float(cfg.lr if lr is None else lr)
         self.t = 0
         if cfg.optimizer == "adam":
-            self.m = [torch.zeros_like(p) for p in params]
-            self.v = [torch.zeros_like(p) for p in params]
+            if state is None:
+                self.m = [torch.zeros_like(p) for p in params]
+                self.v = [torch.zeros_like(p) for p in params]
+            else:
+                m, v, self.t = state
+                self.m = [_t(a).expand_as(p).clone() for a, p in zip(m, params, strict=True)]
+                self.v = [_t(a).expand_as(p).clone() for a, p in zip(v, params, strict=True)]
 
     @torch.no_grad()
     def step(self, params: list[torch.Tensor], grads: list[torch.Tensor]) -> None:
@@ -240,7 +248,8 @@ class BatchedLearner:
             self._vgrad = vmap(grad_and_value(loss_fn, has_aux=True))
 
     def update(self, theta: Params, target: Params, data: dict[str, np.ndarray], weights: np.ndarray,
-               lr: float | None = None, prox_mu: float = 0.0, batches: int = 1) -> UpdateResult:
+               lr: float | None = None, prox_mu: float = 0.0, batches: int = 1,
+               moments: Params | None = None) -> UpdateResult:
         """K local updates from θ: ``data`` columns [K, b, ...] (obs, action, reward, next_obs,
         done = terminated, and for n-step data the per-transition ``discount``), ``weights``
         [K, b] IS weights, ``lr`` this round's learning rate (None: the config's). Returns
@@ -252,12 +261,13 @@ class BatchedLearner:
         ``batches`` = local_steps (`protocol.minibatches` = step): each learner's columns hold
         local_steps minibatches one after another ([K, local_steps·b, ...]), step s trains on the
         s-th; |δ| of each is measured under the local model before its step, the loss is their
-        mean."""
+        mean.
+
+        ``moments`` (`dqn.optimizer_state: federated`): the round's optimiser state
+        (`fedhub.rl.optstate`), every learner's Adam starts from it; the result then carries
+        each learner's moments after its last step."""
         cfg = self.cfg
-        for name, params in (("theta", theta), ("target", target)):
-            shapes = {key: tuple(v.shape) for key, v in params.items()}
-            if shapes != self.shapes:
-                raise ValueError(f"update: {name} has shapes {shapes}, this learner expects {self.shapes}")
+        self._check_inputs(theta, target, moments)
         d = _batch_tensors(data, weights)
         if d["obs"].dim() != 3 or d["weights"].shape != d["obs"].shape[:2]:
             raise ValueError(
@@ -272,7 +282,8 @@ class BatchedLearner:
             q_next_target = forward_shared(tgt, d["next_obs"], self.n)  # [K, b, A], fixed all round
         plist = [_t(theta[name]).expand(k, *theta[name].shape).clone() for name in self.names]
         anchor = [p.clone() for p in plist] if prox_mu > 0 else None
-        opt = _Optimizer(cfg, plist, lr)
+        opt = _Optimizer(cfg, plist, lr, None if moments is None else
+                         optstate.split(moments, self.names))
         full, full_qnt, full_disc = d, q_next_target, discount
         tds, losses = [], []
         for step in range(cfg.local_steps):
@@ -288,27 +299,7 @@ class BatchedLearner:
                 grads = [grads_d[name] for name in self.names]
                 loss = loss.detach()
             else:
-                for p in plist:
-                    p.requires_grad_(True)
-                stacked = dict(zip(self.names, plist, strict=True))
-                q = forward_stacked(stacked, d["obs"], self.n)
-                q_sa = q.gather(-1, d["action"].unsqueeze(-1)).squeeze(-1)
-                with torch.no_grad():
-                    if cfg.double_dqn:
-                        a_star = forward_stacked(stacked, d["next_obs"], self.n).argmax(-1)
-                    else:
-                        a_star = q_next_target.argmax(-1)
-                    next_v = q_next_target.gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
-                    y = d["reward"] + discount * d["not_done"] * next_v
-                delta = q_sa - y
-                loss_k = (d["weights"] * td_loss(delta, cfg)).mean(-1)  # [K]
-                # The K losses are independent, so d(Σ_k loss_k)/dθ_k is exactly learner k's gradient.
-                # Easy to overlook: the weight grads come back in the transposed layout of the
-                # W^T views used by baddbmm; Adam's elementwise ops on mixed strides run several
-                # times slower than one copy into the parameters' layout.
-                grads = [g.contiguous() for g in torch.autograd.grad(loss_k.sum(), plist)]
-                td, loss = delta.detach().abs(), loss_k.detach()
-                plist = [p.detach() for p in plist]
+                grads, td, loss = self._bmm_grads(plist, d, q_next_target, discount)
             if anchor is not None:
                 # ∇ of μ/2 ‖w − θ‖² is μ (w − θ); added before clipping, as a loss term would be.
                 grads = [g + prox_mu * (p - a) for g, p, a in zip(grads, plist, anchor, strict=True)]
@@ -318,7 +309,50 @@ class BatchedLearner:
             opt.step(plist, grads)
         out = {name: p.detach().numpy() for name, p in zip(self.names, plist, strict=True)}
         td0, loss0 = torch.cat(tds, dim=1), torch.stack(losses).mean(0)
-        return UpdateResult(out, td0.numpy().astype(np.float32), loss0.numpy().astype(np.float32))
+        kept = None if moments is None else optstate.join(
+            self.names, [m.numpy() for m in opt.m], [v.numpy() for v in opt.v])
+        return UpdateResult(out, td0.numpy().astype(np.float32), loss0.numpy().astype(np.float32),
+                            kept)
+
+
+    def _bmm_grads(self, plist: list[torch.Tensor], d: dict, q_next_target: torch.Tensor,
+                   discount: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+        """One local step's gradients of the K learners by batched matmuls, with |δ| [K, b] and
+        the loss [K] under the parameters before the step."""
+        cfg = self.cfg
+        for p in plist:
+            p.requires_grad_(True)
+        stacked = dict(zip(self.names, plist, strict=True))
+        q = forward_stacked(stacked, d["obs"], self.n)
+        q_sa = q.gather(-1, d["action"].unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            if cfg.double_dqn:
+                a_star = forward_stacked(stacked, d["next_obs"], self.n).argmax(-1)
+            else:
+                a_star = q_next_target.argmax(-1)
+            next_v = q_next_target.gather(-1, a_star.unsqueeze(-1)).squeeze(-1)
+            y = d["reward"] + discount * d["not_done"] * next_v
+        delta = q_sa - y
+        loss_k = (d["weights"] * td_loss(delta, cfg)).mean(-1)  # [K]
+        # The K losses are independent, so d(Σ_k loss_k)/dθ_k is exactly learner k's gradient.
+        # Easy to overlook: the weight grads come back in the transposed layout of the W^T views
+        # used by baddbmm; Adam's elementwise ops on mixed strides run several times slower than
+        # one copy into the parameters' layout.
+        grads = [g.contiguous() for g in torch.autograd.grad(loss_k.sum(), plist)]
+        for p in plist:
+            p.requires_grad_(False)
+        return grads, delta.detach().abs(), loss_k.detach()
+
+    def _check_inputs(self, theta: Params, target: Params, moments: Params | None) -> None:
+        for name, params in (("theta", theta), ("target", target)):
+            shapes = {key: tuple(v.shape) for key, v in params.items()}
+            if shapes != self.shapes:
+                raise ValueError(f"update: {name} has shapes {shapes}, this learner expects {self.shapes}")
+        if moments is not None:
+            if self.cfg.optimizer != "adam":
+                raise ValueError(f"update: optimiser moments given, but the optimizer is "
+                                 f"{self.cfg.optimizer}")
+            optstate.check(moments, theta)
 
 
 def _minibatch_slicer(n: int, batches: int, local_steps: int):
@@ -334,9 +368,11 @@ def _minibatch_slicer(n: int, batches: int, local_steps: int):
 
 
 def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weights: np.ndarray, cfg: DQNConfig,
-                lr: float | None = None, prox_mu: float = 0.0, batches: int = 1) -> UpdateResult:
+                lr: float | None = None, prox_mu: float = 0.0, batches: int = 1,
+                moments: Params | None = None) -> UpdateResult:
     """Reference for `BatchedLearner.update`: K separate nn.Module learners with torch.optim,
-    updated one after another. Same inputs, same result up to float rounding; slower."""
+    updated one after another (given `moments`, each torch Adam starts from that state). Same
+    inputs, same result up to float rounding; slower."""
     obs_dim, n_actions = theta["l0.weight"].shape[1], theta[f"l{policy.n_layers(theta) - 1}.bias"].shape[0]
     sizes = layer_sizes(obs_dim, n_actions, cfg.hidden)
     if cfg.torch_threads:
@@ -348,12 +384,17 @@ def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weig
     target_net.load_state_dict({name: _t(v) for name, v in target.items()})
     theta_t = {name: _t(v) for name, v in theta.items()}
     net = QNet(sizes, cfg.dueling)  # one module, reloaded with θ for each learner (construction is costly)
-    outs, tds, losses = [], [], []
+    outs, tds, losses, kept = [], [], [], []
     lr = float(cfg.lr if lr is None else lr)
     for i in range(k):
         net.load_state_dict(theta_t)
         if cfg.optimizer == "adam":
             opt = torch.optim.Adam(net.parameters(), lr=lr, betas=cfg.adam_betas, eps=cfg.adam_eps)
+            if moments is not None:
+                for name, p in net.named_parameters():
+                    opt.state[p] = {"step": torch.tensor(float(moments["step"])),
+                                    "exp_avg": _t(moments[f"m/{name}"]).clone(),
+                                    "exp_avg_sq": _t(moments[f"v/{name}"]).clone()}
         else:
             opt = torch.optim.SGD(net.parameters(), lr=lr)
         td_i, loss_i = [], []
@@ -387,5 +428,10 @@ def loop_update(theta: Params, target: Params, data: dict[str, np.ndarray], weig
         tds.append(np.concatenate(td_i))
         losses.append(float(np.mean(loss_i)))
         outs.append({name: p.detach().numpy().copy() for name, p in net.named_parameters()})
+        if moments is not None:
+            kept.append({f"{part}/{name}": opt.state[p][key].numpy().copy()
+                         for part, key in (("m", "exp_avg"), ("v", "exp_avg_sq"))
+                         for name, p in net.named_parameters()})
     stacked = {name: np.stack([o[name] for o in outs]) for name in outs[0]}
-    return UpdateResult(stacked, np.stack(tds).astype(np.float32), np.asarray(losses, dtype=np.float32))
+    return UpdateResult(stacked, np.stack(tds).astype(np.float32), np.asarray(losses, dtype=np.float32),
+                        {key: np.stack([m[key] for m in kept]) for key in kept[0]} if kept else None)

@@ -53,7 +53,11 @@ class DQNConfig(BaseModel):
     gamma: Real = Field(0.99, ge=0.0, le=1.0)
     """discount factor"""
     optimizer: Literal["adam", "sgd"] = "adam"
-    """local optimizer (fresh state each round; sgd is plain, no momentum)"""
+    """local optimizer (sgd is plain, no momentum)"""
+    optimizer_state: Literal["fresh", "federated"] = "fresh"
+    """Adam's state across rounds: fresh every local update (the paper's protocol), or
+    federated: the moments travel with θ and are averaged with it at both levels
+    (`fedhub.rl.optstate`; needs optimizer adam and averaging strategies)"""
     grad_clip: Real | None = Field(10.0, ge=0.0)
     """clip each learner's gradient to this global L2 norm; 0 or null disables"""
     huber_delta: Real = Field(1.0, gt=0.0)

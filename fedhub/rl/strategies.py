@@ -120,6 +120,10 @@ class Strategy:
 
     name: ClassVar[str] = ""
     stateful: ClassVar[bool] = False
+    #: The next model is a weighted mean of the updates (or a server step on that mean's
+    #: pseudo-gradient); only then may optimiser moments be averaged beside it
+    #: (`dqn.optimizer_state: federated`). A user's strategy says so itself.
+    averages: ClassVar[bool] = False
     Params: ClassVar[type[BaseModel]] = _NoParams
 
     def __init__(self, **params: Any):
@@ -157,6 +161,7 @@ class FedAvg(Strategy):
     """Σ w_k θ_k / Σ w_k with w_k the transitions update k used (McMahan et al. 2017)."""
 
     name = "fedavg"
+    averages = True
 
     def aggregate(self, round_, reference, updates, weights):
         return fedavg_mod.fedavg(updates, weights=weights)
@@ -196,6 +201,7 @@ class _ServerOpt(Strategy):
     m starts at 0, v at τ²; no bias correction (as in the paper)."""
 
     stateful = True
+    averages = True
     Params = _OptParams
 
     def __init__(self, **params):
@@ -408,6 +414,8 @@ class Aggregated:
     params: Params | None
     accepted: list[int]
     rejected: list[dict] = field(default_factory=list)
+    moments: Params | None = None
+    """the accepted updates' optimiser moments averaged with their weights (given moments)"""
 
 
 class Aggregator:
@@ -422,8 +430,13 @@ class Aggregator:
 
     def aggregate(self, round_: int, reference: Params, updates: Updates,
                   weights: Sequence[float] | np.ndarray | None = None,
-                  names: Sequence[str] | None = None) -> Aggregated:
+                  names: Sequence[str] | None = None, moments: Updates | None = None) -> Aggregated:
+        """The update check, then the strategy. `moments` (`dqn.optimizer_state: federated`):
+        each update's optimiser moments, in the same form as `updates`; the accepted ones are
+        averaged with the same weights (`fedhub.rl.optstate`)."""
         n = count(updates)
+        if moments is not None and count(moments) != n:
+            raise ValueError(f"aggregate: {count(moments)} moment sets for {n} updates")
         names = [str(s) for s in names] if names is not None else [f"update {i}" for i in range(n)]
         w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
         accepted, rejected = self.check.check(reference, updates, names)
@@ -433,7 +446,8 @@ class Aggregator:
         if not wa.sum() > 0:  # nobody reports what they used: count them alike
             wa = np.ones(len(accepted))
         params = self.strategy.aggregate(round_, reference, subset(updates, accepted), wa)
-        return Aggregated(params, accepted, rejected)
+        avg = None if moments is None else fedavg_mod.fedavg(subset(moments, accepted), weights=wa)
+        return Aggregated(params, accepted, rejected, avg)
 
 
 # ---- Byzantine faults (fault injection for tests and the reliability figures) --------------------

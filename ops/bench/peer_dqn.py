@@ -13,7 +13,9 @@ Three contenders, the same number of environment steps, the same seeds, one run:
   gradient step; the paper's protocol trains every local step on one minibatch),
   target sync every round (SB3 syncs every 10 env steps, i.e. the target equals θ at every train
   call), ε linear over 0.16 of the rounds to 0.04, learn_starts = learning_starts, uniform
-  replay of 1e5, vanilla (not double) DQN, Huber loss, gradient clip 10, the same network.
+  replay of 1e5, vanilla (not double) DQN, Huber loss, gradient clip 10, the same network, and
+  Adam's state kept from round to round (`dqn.optimizer_state=federated`: with one cluster and
+  K = 1 the one learner's Adam runs on across the rounds, as SB3's does).
   Runs in local mode (one process, like SB3) through the whole round protocol.
 - **fedhub_echfrl**: the EC-HFRL defaults of the schema (PER, double DQN, local_steps 16,
   target_sync 10, ε to 0.2, 128x128) on 4 clusters of 4 UAVs with K = 4 and the same total
@@ -95,6 +97,7 @@ def peer_overrides(steps: int) -> list[str]:
         "replay.kind=uniform", f"replay.capacity={ZOO['buffer_size']}", "replay.log_experience=false",
         f"dqn.hidden={ZOO['net_arch']}", f"dqn.lr={ZOO['learning_rate']}", f"dqn.gamma={ZOO['gamma']}",
         "dqn.double_dqn=false", "dqn.grad_clip=10", "dqn.huber_delta=1.0",
+        "dqn.optimizer_state=federated",
         "explore.eps_start=1.0", f"explore.eps_end={ZOO['exploration_final_eps']}",
         f"explore.eps_decay_rounds={max(1, round(ZOO['exploration_fraction'] * rounds))}",
     ]

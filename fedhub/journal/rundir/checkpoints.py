@@ -81,12 +81,15 @@ def _npz_writer(arrays: dict, compressed: bool = False):
     return write
 
 
-def _global_files(theta: dict, target: dict, state: dict, strategy: dict | None = None) -> dict:
+def _global_files(theta: dict, target: dict, state: dict, strategy: dict | None = None,
+                  moments: dict | None = None) -> dict:
     """θ and the target (`theta/<name>`, `target/<name>`; a stateful strategy's arrays as
-    `strategy/<name>`) in `global.npz`, the server's state in `global.json`."""
+    `strategy/<name>`, a federated optimiser state as `optim/<key>`) in `global.npz`, the
+    server's state in `global.json`."""
     arrays = {**{f"theta/{k}": v for k, v in theta.items()},
               **{f"target/{k}": v for k, v in target.items()},
-              **{f"strategy/{k}": v for k, v in (strategy or {}).items()}}
+              **{f"strategy/{k}": v for k, v in (strategy or {}).items()},
+              **{f"optim/{k}": v for k, v in (moments or {}).items()}}
     return {GLOBAL_NPZ: _npz_writer(arrays), GLOBAL_STATE: dumps(state, indent=None).encode()}
 
 
@@ -96,14 +99,14 @@ def state_series(run_dir: PathLike) -> generations.Series:
 
 
 def commit_state(run_dir: PathLike, theta: dict, target: dict, state: dict,
-                 strategy: dict | None = None) -> Path:
+                 strategy: dict | None = None, moments: dict | None = None) -> Path:
     """The server's per-round commit as a new generation of `state/` (one atomic rename)."""
-    return state_series(run_dir).commit(_global_files(theta, target, state, strategy),
+    return state_series(run_dir).commit(_global_files(theta, target, state, strategy, moments),
                                         extra={"round": int(state.get("completed", -1))})
 
 
 def write_global(d: PathLike, theta: dict, target: dict, state: dict,
-                 strategy: dict | None = None) -> None:
+                 strategy: dict | None = None, moments: dict | None = None) -> None:
     """θ and the target (`global.npz`, `theta/<name>`, `target/<name>`) and the server's state
     (`global.json`) as one folder generation `d` with its manifest (`fedhub.journal.generations`)."""
     d = Path(d)
@@ -112,14 +115,16 @@ def write_global(d: PathLike, theta: dict, target: dict, state: dict,
     if other:  # the new generation replaces the folder whole: never one that holds more
         raise RunDirError(f"{d}: not a global-model folder (it holds {', '.join(other[:5])}); "
                           f"give an empty or new folder")
-    generations.commit_dir(d, _global_files(theta, target, state, strategy), thing="global")
+    generations.commit_dir(d, _global_files(theta, target, state, strategy, moments),
+                           thing="global")
 
 
 def write_checkpoint(run_dir: PathLike, t: int, theta: dict, target: dict, state: dict,
-                     wall_time_s: float, keep: int, strategy: dict | None = None) -> Path:
+                     wall_time_s: float, keep: int, strategy: dict | None = None,
+                     moments: dict | None = None) -> Path:
     """Checkpoint `round-<t>/` (the global files and `driver.json`) as one generation, then
     `latest.json`, then the oldest beyond `keep` removed: each step atomic."""
-    files = _global_files(theta, target, state, strategy)
+    files = _global_files(theta, target, state, strategy, moments)
     files[DRIVER] = dumps({"round": int(t), "wall_time_s": float(wall_time_s)}).encode()
     d = generations.commit_dir(checkpoint_dir(run_dir, t), files, thing="checkpoint",
                                extra={"round": int(t)})
@@ -197,10 +202,19 @@ def read_global(d: PathLike, check: bool = True) -> tuple[dict, dict, dict]:
 
 def read_strategy_state(d: PathLike) -> dict:
     """The global strategy's arrays that `write_global` stored ({} if none)."""
+    return _read_group(d, "strategy/")
+
+
+def read_moments(d: PathLike) -> dict:
+    """The federated optimiser state that `write_global` stored ({} if none)."""
+    return _read_group(d, "optim/")
+
+
+def _read_group(d: PathLike, prefix: str) -> dict:
     import numpy as np
 
     with np.load(Path(d) / GLOBAL_NPZ, allow_pickle=False) as z:
-        return {k[len("strategy/"):]: z[k] for k in z.files if k.startswith("strategy/")}
+        return {k[len(prefix):]: z[k] for k in z.files if k.startswith(prefix)}
 
 
 def list_checkpoints(run_dir: PathLike) -> list[Path]:

@@ -203,13 +203,17 @@ class LearningEnergy:
         self.train_model = train_model
 
     def add_round(self, ledger: EnergyLedger, t: int, cluster: int, learners, ch: int,
-                  theta: dict, train_seconds=None) -> dict[str, float]:
+                  theta: dict, train_seconds=None, carried: dict | None = None) -> dict[str, float]:
         """E_train and E_comm for each active learner, E_agg for the CH UAV, into `ledger`.
         `train_seconds`: each learner's measured compute time (required with train_model =
-        time). Returns E_agg's two parts {agg_ch, agg_server}, J (their sum is the agg booked)."""
+        time). `carried`: arrays that travel and are averaged with θ (a federated optimiser
+        state's moments): they add to what is sent and averaged, not to the training FLOPs.
+        Returns E_agg's two parts {agg_ch, agg_server}, J (their sum is the agg booked)."""
         compute, radio = self.profiles.compute, self.profiles.radio
         n_params = int(sum(v.size for v in theta.values()))
-        n_bytes = int(sum(v.nbytes for v in theta.values()))
+        payload = [*theta.values(), *(carried or {}).values()]
+        n_averaged = int(sum(np.size(v) for v in payload))
+        n_bytes = int(sum(np.asarray(v).nbytes for v in payload))
         learners = np.asarray(learners, np.int64)
         if self.train_model == "time":
             if train_seconds is None or np.shape(train_seconds) not in ((), learners.shape):
@@ -224,7 +228,7 @@ class LearningEnergy:
         # The CH UAV: the member link (receive the K uploads, average, broadcast once) and the
         # server link (send the cluster model up, receive the global model).
         parts = {
-            "agg_ch": float(agg_energy(len(learners), n_params, compute, radio=radio,
+            "agg_ch": float(agg_energy(len(learners), n_averaged, compute, radio=radio,
                                        distances_m=np.full(len(learners), self.d_member),
                                        n_bytes=n_bytes)),
             "agg_server": float(comm_energy(n_bytes, self.d_server, radio)),
