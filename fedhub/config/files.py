@@ -4,6 +4,7 @@ checked) and writing it back (`dump`, the commented `fedhub init` file)."""
 from __future__ import annotations
 
 import copy
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -72,7 +73,7 @@ def resolve(name_or_path: str | Path) -> Path:
 
 def _read_yaml(text: str, source: str) -> dict:
     try:
-        data = yaml.safe_load(text)
+        data = copy.deepcopy(_parsed(text))  # the caller may change it (overrides)
     except yaml.YAMLError as exc:
         raise ConfigError("", f"{source} is not valid YAML: {exc}") from None
     if data is None:
@@ -80,6 +81,12 @@ def _read_yaml(text: str, source: str) -> dict:
     if not isinstance(data, dict):
         raise ConfigError("", f"{source} must hold a mapping at the top level, got {type(data).__name__}")
     return data
+
+
+@functools.lru_cache(maxsize=32)
+def _parsed(text: str):
+    """YAML text parsed once per process (a sweep worker loads the same base for every trial)."""
+    return yaml.safe_load(text)
 
 
 def _read_file(p: Path) -> str:
