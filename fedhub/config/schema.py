@@ -148,7 +148,7 @@ class ProtocolConfig(Section):
     b: int = Field(64, ge=1, le=65536)
     """b: minibatch size of each active learner"""
     local_steps: int = Field(16, ge=1, le=1000)
-    """local gradient steps of each active learner per round (fresh Adam state: 1 step ≈ lr·sign(g))"""
+    """local gradient steps of each active learner per round (with a fresh Adam state, 1 step ≈ lr·sign(g); see dqn.optimizer_state)"""
     minibatches: Literal["round", "step"] = "round"
     """round: each active learner draws one minibatch of b per round and takes all its local steps
     on it (the paper's protocol); step: a fresh minibatch of b for every local step (local_steps·b
