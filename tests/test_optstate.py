@@ -162,3 +162,4 @@ def test_a_run_dir_cannot_be_continued_under_the_other_optimizer_state(smoke_cop
     cfg = config.load(support.SMOKE, [*FEDERATED, "run.rounds=8"])
     with pytest.raises(Exception, match="optimizer_state fresh, this run has federated"):
         driver.train(cfg, smoke_copy, resume=True)
+

@@ -182,10 +182,56 @@ def figures(runs: dict[str, list[dict]], steps: int, episodes: int) -> dict:
     sb3_ret = out["sb3_return"]
     out["return_ratio_vs_sb3"] = out["fedhub_peer_return"] / sb3_ret if sb3_ret else None
     out["time_ratio_vs_sb3"] = out["fedhub_peer_time_s"] / out["sb3_time_s"]
+    # Seeds run in one process both contenders one after the other: the per-seed time ratio
+    # sees the same load on both sides, the ratio of means does not when seeds run apart.
+    out["time_ratio_vs_sb3_median_per_seed"] = statistics.median(
+        f["time_s"] / s["time_s"] for f, s in _by_seed(runs["fedhub_peer"], runs["sb3"]))
+    out["vs_sb3_test"] = compare([r["return"] for r in runs["sb3"]],
+                                 [r["return"] for r in runs["fedhub_peer"]])
     if "fedhub_echfrl_return" in out:
         out["echfrl_return_ratio_vs_sb3"] = out["fedhub_echfrl_return"] / sb3_ret if sb3_ret else None
         out["echfrl_time_ratio_vs_sb3"] = out["fedhub_echfrl_time_s"] / out["sb3_time_s"]
     out["runs"] = runs
+    return out
+
+
+def _by_seed(a: list[dict], b: list[dict]) -> list[tuple[dict, dict]]:
+    other = {r["seed"]: r for r in b}
+    return [(r, other[r["seed"]]) for r in a if r["seed"] in other]
+
+
+#: The return target: fedhub's mean final return at least this share of SB3's.
+TARGET = 0.95
+
+
+def compare(sb3: list[float], ours: list[float], n_boot: int = 10_000, seed: int = 0) -> dict:
+    """Is fedhub's mean final return ≥ TARGET × SB3's? The ratio of means with a 95 % bootstrap
+    interval (seeds resampled within each contender), the verdict that interval gives (`met`:
+    above the target, `missed`: below, else `inconclusive`), Welch's t-test and the Mann-Whitney
+    U test of equal returns (two-sided; returns pile up at CartPole's cap of 500, so the rank test
+    is the safer one), and the power Welch's test had to see a gap of (1 − TARGET) × SB3's mean."""
+    import numpy as np
+    from scipy import stats as st
+
+    from fedhub.study import stats
+
+    a, b = np.asarray(sb3, float), np.asarray(ours, float)
+    out: dict = {"n_sb3": int(a.size), "n_fedhub": int(b.size), "target": TARGET}
+    if a.size < 2 or b.size < 2:
+        return {**out, "verdict": "inconclusive (fewer than 2 seeds a side)"}
+    rng = np.random.default_rng(seed)
+    ra = a[rng.integers(0, a.size, (n_boot, a.size))].mean(1)
+    rb = b[rng.integers(0, b.size, (n_boot, b.size))].mean(1)
+    ratio = rb / np.where(ra > 0, ra, np.nan)
+    lo, hi = (float(x) for x in np.nanquantile(ratio, [0.025, 0.975]))
+    out.update(ratio=float(b.mean() / a.mean()), ratio_ci95=[round(lo, 3), round(hi, 3)],
+               verdict="met" if lo >= TARGET else "missed" if hi < TARGET else "inconclusive")
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    se = float(np.sqrt(va + vb))
+    df = int((va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))) if se > 0 else a.size + b.size - 2
+    out["welch_p"] = stats.t_p(float(b.mean() - a.mean()), se, max(1, df))
+    out["mannwhitney_p"] = float(st.mannwhitneyu(a, b, alternative="two-sided").pvalue)
+    out["power_at_5pct_gap"] = stats.power_t((1 - TARGET) * float(a.mean()), se, max(1, df))
     return out
 
 
