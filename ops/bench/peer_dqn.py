@@ -173,6 +173,7 @@ def main() -> int:
 
 def figures(runs: dict[str, list[dict]], steps: int, episodes: int) -> dict:
     """Means over seeds and the ratios against SB3 (time: fedhub's mean wall / SB3's)."""
+    runs = {name: sorted(rs, key=lambda r: r["seed"]) for name, rs in runs.items()}
     out = {"steps": steps, "episodes": episodes,
            "seeds": sorted({r["seed"] for rs in runs.values() for r in rs})}
     for name, rs in runs.items():
