@@ -163,3 +163,21 @@ def test_a_run_dir_cannot_be_continued_under_the_other_optimizer_state(smoke_cop
     with pytest.raises(Exception, match="optimizer_state fresh, this run has federated"):
         driver.train(cfg, smoke_copy, resume=True)
 
+
+
+def test_an_update_whose_moments_cannot_be_averaged_is_rejected_not_averaged():
+    # Prepare: three finite updates; one sends NaN moments, one a negative second moment.
+    ref = {"w": np.zeros(2, np.float32)}
+    updates = {"w": np.ones((3, 2), np.float32)}
+    moments = {"m/w": np.array([[1, 1], [np.nan, 1], [3, 3]], np.float32),
+               "v/w": np.array([[1, 1], [1, 1], [-1, 1]], np.float32)}
+    agg = strategies.Aggregator(strategies.FedAvg(), strategies.UpdateCheck(enabled=False))
+    # Execute
+    out = agg.aggregate(0, ref, updates, moments=moments)
+    # Assert: both are rejected as `bad_moments`; the model and the moments are the first's.
+    assert [(r["index"], r["reason"]) for r in out.rejected] == [(1, "bad_moments"), (2, "bad_moments")]
+    assert out.accepted == [0]
+    np.testing.assert_array_equal(out.moments["m/w"], [1, 1])
+    # Every update bad: nothing accepted, θ and the moments stay (the callers keep theirs).
+    moments["m/w"][0, 0] = np.inf
+    assert agg.aggregate(0, ref, updates, moments=moments).params is None

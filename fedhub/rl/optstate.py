@@ -85,3 +85,20 @@ def check(state: Mapping[str, np.ndarray], theta: Mapping[str, np.ndarray]) -> N
                                  + (" and non-negative" if part == "v" else ""))
     if np.ndim(state[STEP]) != 0 or step(state) < 0:
         raise ValueError(f"optimizer state: step must be a count >= 0, got {state[STEP]!r}")
+
+
+def valid_rows(moments, n: int) -> np.ndarray:
+    """bool [n]: which of n contributors' moments (a list of Params or one stacked Params, every
+    array [n, ...]) can be averaged: every value finite and every second moment ≥ 0."""
+    ok = np.ones(n, bool)
+    if isinstance(moments, Mapping):
+        for k, v in moments.items():
+            a = np.asarray(v).reshape(n, -1)
+            bad = ~np.isfinite(a)
+            if k.startswith("v/"):
+                bad |= a < 0
+            ok &= ~bad.any(1)
+        return ok
+    for i, row in enumerate(moments):
+        ok[i] = bool(valid_rows({k: np.asarray(v)[None] for k, v in row.items()}, 1)[0])
+    return ok

@@ -40,6 +40,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from fedhub.rl import fedavg as fedavg_mod
+from fedhub.rl import optstate
 
 Params = dict[str, np.ndarray]
 Updates = Sequence[Mapping[str, np.ndarray]] | Mapping[str, np.ndarray]
@@ -440,6 +441,12 @@ class Aggregator:
         names = [str(s) for s in names] if names is not None else [f"update {i}" for i in range(n)]
         w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
         accepted, rejected = self.check.check(reference, updates, names)
+        if moments is not None:  # an update whose moments cannot be averaged does not count
+            ok = optstate.valid_rows(moments, n)
+            rejected += [{"index": i, "name": names[i], "reason": "bad_moments", "norm": None,
+                          "threshold": None} for i in accepted if not ok[i]]
+            rejected.sort(key=lambda r: r["index"])
+            accepted = [i for i in accepted if ok[i]]
         if not accepted:
             return Aggregated(None, [], rejected)
         wa = w[accepted]
