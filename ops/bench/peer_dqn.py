@@ -26,6 +26,12 @@ seeds) for its mean return. Torch runs with one thread for every contender.
 
     .venv/bin/python ops/bench/peer_dqn.py [--quick] [--steps 50000] [--seeds 0 1 2]
     .venv/bin/python ops/bench/peer_dqn.py --merge out0.txt out1.txt out2.txt  # seeds run apart
+    .venv/bin/python ops/bench/peer_dqn.py --curve 10 ...   # also the learning curves, compared
+
+With `--curve N` both contenders' greedy policies are also evaluated every N rounds (10
+episodes a point; the time it takes is not counted as training time) and the curves' means
+are compared too (`auc_ratio_vs_sb3`, `vs_sb3_auc_test`): a less noisy measure than the last
+point alone.
 
 Last output line: one JSON object with `return_ratio_vs_sb3` (fedhub_peer's mean final
 evaluation return / SB3's) and `time_ratio_vs_sb3` (fedhub_peer's training wall time / SB3's),
@@ -62,23 +68,66 @@ def evaluate(policy_fn, episodes: int, seed: int) -> float:
     return envs.evaluate(WORLD, policy_fn, episodes, seed, 1, **PARAMS)["mean_return"]
 
 
-def run_sb3(steps: int, seed: int, episodes: int, eval_seed: int) -> dict:
+class _Curve:
+    """The learning curve: the greedy policy's mean return after every `every` rounds (of
+    train_freq steps), `episodes` episodes on seeds fixed per point, and the time it took (not
+    training time: subtracted from the contender's wall time)."""
+
+    def __init__(self, every: int, episodes: int, eval_seed: int):
+        self.every, self.episodes, self.eval_seed = int(every), int(episodes), int(eval_seed)
+        self.points: dict[int, float] = {}  # env steps -> mean return
+        self.seconds = 0.0
+
+    def due(self, steps: int) -> bool:
+        return self.every > 0 and steps > 0 and steps not in self.points and \
+            steps % (self.every * ZOO["train_freq"]) == 0
+
+    def add(self, steps: int, act) -> None:
+        t = time.perf_counter()
+        self.points[steps] = evaluate(act, self.episodes, self.eval_seed + 7919 * steps)
+        self.seconds += time.perf_counter() - t
+
+    def result(self) -> dict:
+        if not self.points:
+            return {}
+        pts = sorted(self.points.items())
+        return {"curve": [[k, round(v, 1)] for k, v in pts],
+                "auc": statistics.mean(v for _, v in pts)}
+
+
+def run_sb3(steps: int, seed: int, episodes: int, eval_seed: int, curve: _Curve | None = None) -> dict:
     import gymnasium as gym
     import torch
     from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback
 
     torch.set_num_threads(1)
     z = dict(ZOO)
     net_arch = z.pop("net_arch")
     model = DQN("MlpPolicy", gym.make(PARAMS["id"]), seed=seed, device="cpu", verbose=0,
                 policy_kwargs={"net_arch": net_arch}, **z)
-    t = time.perf_counter()
-    model.learn(total_timesteps=steps)
-    wall = time.perf_counter() - t
 
     def act(obs):
         return model.predict(obs, deterministic=True)[0]
-    return {"return": evaluate(act, episodes, eval_seed), "time_s": wall}
+
+    class Points(BaseCallback):  # a rollout starts after the train call of the one before it
+        def _on_rollout_start(self) -> None:
+            if curve is not None and curve.due(self.num_timesteps):
+                curve.add(self.num_timesteps, act)
+
+        def _on_step(self) -> bool:
+            return True
+
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps, callback=Points())
+    wall = time.perf_counter() - t
+    out = {"return": evaluate(act, episodes, eval_seed), "time_s": wall}
+    if curve is not None:
+        if curve.due(steps):
+            curve.add(steps, act)
+        out["time_s"] = wall - curve.seconds
+        out.update(curve.result())
+    return out
 
 
 def peer_overrides(steps: int) -> list[str]:
@@ -117,22 +166,38 @@ def echfrl_overrides(steps: int) -> list[str]:
     ]
 
 
-def run_fedhub(overrides: list[str], seed: int, episodes: int, eval_seed: int) -> dict:
+def run_fedhub(overrides: list[str], seed: int, episodes: int, eval_seed: int,
+               curve: _Curve | None = None) -> dict:
     from fedhub import config
     from fedhub.job import driver
+    from fedhub.journal import rundir
     from fedhub.tools import policies
 
+    extra = [f"run.checkpoint_every={curve.every}"] if curve is not None else []
     data = config.apply_overrides({"env": {"name": WORLD, "params": PARAMS},
-                                   "runtime": {"mode": "local"}}, [f"run.seed={seed}", *overrides])
+                                   "runtime": {"mode": "local"}},
+                                  [f"run.seed={seed}", *overrides, *extra])
     cfg = config.from_dict(data)
     with tempfile.TemporaryDirectory(prefix="peer-dqn-") as tmp:
         run_dir = Path(tmp) / "run"
         run_dir.mkdir()
+
+        def points(_report=None) -> None:  # a checkpoint of round r holds θ after (r+1)·B steps
+            d = rundir.latest_checkpoint(run_dir)
+            steps = None if d is None else (rundir.checkpoint_round(d) + 1) * ZOO["train_freq"]
+            if steps is not None and curve.due(steps):
+                curve.add(steps, policies.load_policy(d).act)
+
         t = time.perf_counter()
-        driver.train(cfg, run_dir)
+        driver.train(cfg, run_dir, on_round=points if curve is not None else None)
         wall = time.perf_counter() - t
         pol = policies.load_policy(run_dir)
-        return {"return": evaluate(pol.act, episodes, eval_seed), "time_s": wall}
+        out = {"return": evaluate(pol.act, episodes, eval_seed), "time_s": wall}
+        if curve is not None:
+            points()
+            out["time_s"] = wall - curve.seconds
+            out.update(curve.result())
+        return out
 
 
 def main() -> int:
@@ -142,16 +207,22 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--episodes", type=int, default=20, help="evaluation episodes per policy")
     ap.add_argument("--no-echfrl", action="store_true", help="skip the EC-HFRL-defaults contender")
+    ap.add_argument("--curve", type=int, default=0, metavar="ROUNDS",
+                    help="also evaluate every ROUNDS rounds (of train_freq steps) and compare the "
+                         "learning curves' means (10 episodes a point; 0: off)")
     ap.add_argument("--merge", nargs="+", metavar="OUT", default=None,
                     help="combine the outputs of earlier runs (e.g. one per seed, run side by side)")
     args = ap.parse_args()
     steps, seeds = (2048, [0]) if args.quick else (args.steps, args.seeds)
     steps = (steps // ZOO["train_freq"]) * ZOO["train_freq"]  # whole rounds on every side
-    contenders = {"sb3": lambda s, e: run_sb3(steps, s, args.episodes, e),
-                  "fedhub_peer": lambda s, e: run_fedhub(peer_overrides(steps), s, args.episodes, e)}
+    def curve(e):
+        return _Curve(args.curve, 10, e) if args.curve else None
+    contenders = {"sb3": lambda s, e: run_sb3(steps, s, args.episodes, e, curve(e)),
+                  "fedhub_peer": lambda s, e: run_fedhub(peer_overrides(steps), s, args.episodes,
+                                                         e, curve(e))}
     if not args.no_echfrl:
         contenders["fedhub_echfrl"] = lambda s, e: run_fedhub(echfrl_overrides(steps), s,
-                                                              args.episodes, e)
+                                                              args.episodes, e, curve(e))
     if args.merge:
         runs: dict[str, list[dict]] = {}
         for path in args.merge:  # the last line of each earlier output
@@ -189,6 +260,13 @@ def figures(runs: dict[str, list[dict]], steps: int, episodes: int) -> dict:
         f["time_s"] / s["time_s"] for f, s in _by_seed(runs["fedhub_peer"], runs["sb3"]))
     out["vs_sb3_test"] = compare([r["return"] for r in runs["sb3"]],
                                  [r["return"] for r in runs["fedhub_peer"]])
+    if all("auc" in r for name in ("sb3", "fedhub_peer") for r in runs[name]):
+        # The learning curves' means: every point of training, not only the last, so one
+        # seed's late collapse or lucky end weighs less.
+        out["auc_ratio_vs_sb3"] = (statistics.mean(r["auc"] for r in runs["fedhub_peer"])
+                                   / statistics.mean(r["auc"] for r in runs["sb3"]))
+        out["vs_sb3_auc_test"] = compare([r["auc"] for r in runs["sb3"]],
+                                         [r["auc"] for r in runs["fedhub_peer"]])
     if "fedhub_echfrl_return" in out:
         out["echfrl_return_ratio_vs_sb3"] = out["fedhub_echfrl_return"] / sb3_ret if sb3_ret else None
         out["echfrl_time_ratio_vs_sb3"] = out["fedhub_echfrl_time_s"] / out["sb3_time_s"]
