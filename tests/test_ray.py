@@ -1,41 +1,49 @@
-"""Ray mode (fedhub/runtime/ray_backend.py): the runtime's API on Ray actors, the same metrics as
-local mode for the same seed, and `--mode ray` without Ray installed.
+"""Ray mode (fedhub/runtime/ray_backend.py): the runtime's API on Ray actors.
 
-Ray is in the dev extra: these tests run in `make test` (no skip). One local Ray instance per
-test that needs one (~6 s to start here); the multi-node test is tests/test_ray_multinode.py.
+Ray is in the dev extra: these tests run in `make test` (no skip). They share one local Ray
+instance (~6 s to start and stop here), and each test gets a system of its own on it, with its
+own namespace, as runs that join a cluster do; a run that starts and stops its own instance,
+the same metrics as local mode and `--mode ray` without Ray are in tests/test_ray_job.py, the
+multi-node test in tests/test_ray_multinode.py.
 """
 
 import json
 import os
+import shutil
 import signal
-import subprocess
-import sys
+import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
 import ray
-from support import ROOT, SMOKE
 
-from fedhub import config
 from fedhub import runtime as rt
-from fedhub.job import driver
 from fedhub.runtime.testing import BadInit, Counter, Relay
 
-VOLATILE = {"t", "round_time_s"}
 
-
-def _rows(run_dir: Path) -> list[dict]:
-    return [{k: v for k, v in json.loads(x).items() if k not in VOLATILE}
-            for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+@pytest.fixture(scope="module")
+def ray_instance():
+    """One local Ray instance for this module's tests, started as `RaySystem` starts its own
+    (2 CPUs, no dashboard, a short private temp dir, one thread per BLAS) and stopped after."""
+    temp = tempfile.mkdtemp(prefix="fhray-")
+    env = {k: os.environ.get(k, "1") for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                               "MKL_NUM_THREADS")}
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
+             _temp_dir=temp, runtime_env={"env_vars": env})
+    try:
+        yield
+    finally:
+        ray.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 @pytest.fixture
-def system(tmp_path, request):
-    s = rt.init(tmp_path / "run", mode="ray", heartbeat_interval=0.1, num_cpus=2)
+def system(ray_instance, tmp_path, request):
+    s = rt.init(tmp_path / "run", mode="ray", heartbeat_interval=0.1)
     request.addfinalizer(s.close)
+    assert not s.owns_ray  # the module's instance: closing the system leaves it running
     return s
 
 
@@ -150,59 +158,3 @@ def test_ray_broadcast_puts_shared_arrays_once(system):
     # Negative control: separate calls do not share (each call's arguments are its own)
     rt.get([h.sum_array.remote(big) for h in hs], timeout=60)
     assert system.client.puts - before == 1
-
-
-def test_ray_mode_gives_the_same_metrics_as_local_mode(tmp_path, smoke_run):
-    # Prepare: no ray address, so the run starts its own local Ray instance.
-    assert not ray.is_initialized()
-    cfg = config.load(SMOKE, ["runtime.mode=ray"])
-    # Execute
-    summary = driver.train(cfg, tmp_path)
-    # Assert: identical rows (wall-clock fields aside), and Ray was stopped at the end.
-    assert summary["rounds"] == cfg.run.rounds and summary["mode"] == "ray"
-    assert _rows(tmp_path) == _rows(smoke_run) and len(_rows(tmp_path)) > 0
-    assert not ray.is_initialized()
-    started = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
-    assert {e["name"] for e in started if e["kind"] == "actor_started"} >= {
-        "global-server", "cluster-head-c0", "cluster-head-c1", "explorer-c0-0", "learner-c1-1"}
-
-
-def test_mode_ray_without_ray_installed_exits_2(tmp_path):
-    # Prepare: a `ray` package that cannot be imported shadows the real one.
-    fake = tmp_path / "fake"
-    (fake / "ray").mkdir(parents=True)
-    (fake / "ray" / "__init__.py").write_text("raise ImportError('No module named ray')\n")
-    env = {**os.environ, "PYTHONPATH": str(fake)}
-    # Execute
-    p = subprocess.run([sys.executable, "-m", "fedhub", "up", str(SMOKE), "--mode", "ray",
-                        "--no-tui", "--run-dir", str(tmp_path / "run")], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=60)
-    # Assert: exit 2, the install command, no run dir left behind.
-    assert p.returncode == 2, p.stderr
-    assert "pip install 'fedhub[ray]'" in p.stderr
-    assert not (tmp_path / "run").exists()
-
-
-def test_placement_section_is_checked_and_reaches_spawn():
-    from fedhub.actors import topology
-
-    # Prepare
-    cfg = config.load(SMOKE, ['placement.cluster_resources={"1": node_b}',
-                              "placement.strategy=spread", "placement.server_resource=node_a"])
-    d = cfg  # the typed config, as topology.build passes it
-
-    class _Ray:
-        mode = "ray"
-
-    class _Proc:
-        mode = "process"
-
-    # Execute / Assert: cluster 1 needs node_b, cluster 0 nothing, the server node_a ...
-    assert topology.placement(_Ray(), d, 1) == {"scheduling": "spread",
-                                                 "resources": {"node_b": topology.RESOURCE_SHARE}}
-    assert topology.placement(_Ray(), d, 0) == {"scheduling": "spread"}
-    assert topology.placement(_Ray(), d, None)["resources"] == {"node_a": topology.RESOURCE_SHARE}
-    # ... other modes get no placement options, and a cluster that does not exist is an error.
-    assert topology.placement(_Proc(), d, 1) == {}
-    with pytest.raises(config.ConfigError, match="placement.cluster_resources.5"):
-        config.load(SMOKE, ['placement.cluster_resources={"5": node_b}'])
