@@ -21,6 +21,10 @@ from pathlib import Path
 
 import pytest
 
+import fedhub
+from fedhub import cli
+from fedhub.tools import verify
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = {"cartpole": ROOT / "configs" / "cartpole.yaml",
            "simple_spread": ROOT / "configs" / "simple_spread.yaml"}
@@ -92,13 +96,20 @@ def test_a_third_party_world_learns_above_random(trained):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("world", sorted(CONFIGS))
-def test_a_learner_that_does_not_move_theta_fails_the_same_check(world, tmp_path):
-    # Prepare / Execute: the same run (local mode: same results, fewer processes), lr = 1e-9.
+def test_a_learner_that_does_not_move_theta_fails_the_same_check(world, tmp_path, capsys):
+    # Prepare / Execute: the same run (local mode: same results, fewer processes), lr = 1e-9,
+    # trained and evaluated in this process (the same code as `fedhub up` and `fedhub eval`,
+    # whose own processes the tests above run; each would import torch again, ~2.5 CPU-s).
     run_dir = tmp_path / "run"
-    res = _fedhub("up", str(CONFIGS[world]), "--no-tui", "--run-dir", str(run_dir),
-                  "--mode", "local", "--set", "dqn.lr=1e-9")
-    assert res.returncode == 0, res.stderr[-3000:]
-    ev = _eval(run_dir, world)
+    summary = fedhub.train(CONFIGS[world], run_dir=run_dir, mode="local",
+                           overrides=["dqn.lr=1e-9"])
+    assert summary["rounds"] == summary["rounds_total"]
+    rep = verify.verify(run_dir)  # what `fedhub up` checks before it exits 0
+    assert rep.ok, rep.problems
+    capsys.readouterr()
+    assert cli.main(["eval", str(run_dir), "--episodes", str(EVAL_EPISODES[world]),
+                     "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     print(f"\n{world} lr=1e-9: policy return {ev['policy']['mean_return']:.2f} vs random "
           f"{ev['random']['mean_return']:.2f}")
     # Assert
