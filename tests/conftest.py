@@ -37,6 +37,11 @@ def pytest_collection_modifyitems(config, items):
         if shared:  # no "]" or "@" in a group name: xdist would not read it as one
             group = f"{item.path.name}:{','.join(shared)}".replace("]", ")").replace("@", "_")
             item.add_marker(pytest.mark.xdist_group(group))
+    # Files with `slow` tests (10-25 s each) start first, whole files in their own order (so a
+    # module fixture is still built once): otherwise the alphabet leaves test_worlds_system's
+    # for last and one worker finishes them while the other idles.
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)
 
 
 @pytest.fixture
