@@ -195,11 +195,20 @@ def _noise(K, b, kind, env, rng):
             0.1 + rng.normal(0, 0.03), 1e3 * (1 + rng.normal(0, 0.05)))
 
 
-def _fabricated_sweep(tmp_path: Path, name: str, figures_of, seeds=(0, 1, 2), noise_seed=0,
-                      grid=None, fixed=None, legacy=False) -> Path:
+@pytest.fixture(scope="module")
+def trial_configs() -> dict:
+    """The fabricated sweeps' trial configs, loaded once for the module: the sweeps below share
+    most of their 64-192 trials, and a trial's config (two YAML files, validated) is ~20 ms of
+    pure-Python YAML; the report, not the loading, is what these tests check. Read only."""
+    return {}
+
+
+def _fabricated_sweep(tmp_path: Path, configs: dict, name: str, figures_of, seeds=(0, 1, 2),
+                      noise_seed=0, grid=None, fixed=None, legacy=False) -> Path:
     """A sweep dir of fabricated trials. `fixed` sets config keys the grid does not vary; each
     row carries the design columns as `execute_trial` writes them, or (`legacy`) leaves them out
-    as tables written before they existed did, with the trial's config.yaml in its run dir."""
+    as tables written before they existed did, with the trial's config.yaml in its run dir.
+    `configs`: the `trial_configs` cache."""
     from fedhub import config
 
     data = {"name": "fab", "base": [str(ROOT / "configs" / "pd_chem.yaml"),
@@ -210,7 +219,10 @@ def _fabricated_sweep(tmp_path: Path, name: str, figures_of, seeds=(0, 1, 2), no
     rng = np.random.default_rng(noise_seed)
     for t in s.trials():
         env = t.grid["base"]
-        cfg = spec.trial_config(t.base, t.overrides)
+        key = (t.base, tuple(t.overrides))
+        if key not in configs:
+            configs[key] = spec.trial_config(t.base, t.overrides)
+        cfg = configs[key]
         figs = figures_of(cfg.protocol.K, cfg.protocol.b, cfg.replay.kind, env, rng)
         row = summarize(_metrics_rows(*figs), 40, env)
         curves = row.pop("_curves")
@@ -229,9 +241,9 @@ def _verdicts(res) -> dict:
     return {(f["id"], f["world"]): f["verdict"] for f in res["findings"]}
 
 
-def test_report_reproduces_findings_on_a_table_that_has_the_effects(tmp_path):
+def test_report_reproduces_findings_on_a_table_that_has_the_effects(tmp_path, trial_configs):
     # Prepare: the positive control: every effect of the paper, 3 seeds with noise
-    d = _fabricated_sweep(tmp_path, "rep", _paper_like)
+    d = _fabricated_sweep(tmp_path, trial_configs, "rep", _paper_like)
     # Execute
     res = report.build_report(d, tmp_path / "rep_out")
     # Assert: every finding a (K, b) grid can show is reproduced, with its statistics
@@ -259,9 +271,9 @@ def test_report_reproduces_findings_on_a_table_that_has_the_effects(tmp_path):
 
 
 @pytest.mark.parametrize("noise_seed", [0, 1, 2])
-def test_report_never_reproduces_a_success_finding_on_pure_noise(tmp_path, noise_seed):
+def test_report_never_reproduces_a_success_finding_on_pure_noise(tmp_path, trial_configs, noise_seed):
     # Prepare: every cell identical up to seed noise (the negative control)
-    d = _fabricated_sweep(tmp_path, "noise", _noise, noise_seed=noise_seed)
+    d = _fabricated_sweep(tmp_path, trial_configs, "noise", _noise, noise_seed=noise_seed)
     # Execute
     tested, _ = report.findings(report.load_rows(d))
     res = {"findings": tested}
@@ -273,8 +285,8 @@ def test_report_never_reproduces_a_success_finding_on_pure_noise(tmp_path, noise
     assert all(f["verdict"] != report.REPRODUCED for f in res["findings"]), res["findings"]
 
 
-def test_report_contradicts_the_opposite_and_omits_what_the_sweep_lacks(tmp_path):
-    d = _fabricated_sweep(tmp_path, "opp", lambda *a: _paper_like(*a, opposite=True))
+def test_report_contradicts_the_opposite_and_omits_what_the_sweep_lacks(tmp_path, trial_configs):
+    d = _fabricated_sweep(tmp_path, trial_configs, "opp", lambda *a: _paper_like(*a, opposite=True))
     res = report.build_report(d, tmp_path / "opp_out")
     verdicts = _verdicts(res)
     for key in [("ucr_k", "pd_chem"), ("ucr_b", "sd_fire"), ("ucr_b_cut", "pd_chem"),
@@ -290,10 +302,10 @@ def test_report_contradicts_the_opposite_and_omits_what_the_sweep_lacks(tmp_path
 
 
 @pytest.mark.parametrize("legacy", [False, True], ids=["design-columns", "config-of-each-trial"])
-def test_findings_are_tested_at_a_k_the_grid_does_not_vary(tmp_path, legacy):
+def test_findings_are_tested_at_a_k_the_grid_does_not_vary(tmp_path, trial_configs, legacy):
     # Prepare: K fixed by the spec's `set` (the decisive PER sweep's design), b and replay kind
     # on the grid; rows with the design columns, or an older table without them
-    d = _fabricated_sweep(tmp_path, "fixedk", _paper_like, fixed={"protocol.K": 16},
+    d = _fabricated_sweep(tmp_path, trial_configs, "fixedk", _paper_like, fixed={"protocol.K": 16},
                           grid={"protocol.b": [8, 64, 256], "replay.kind": ["per", "uniform"]},
                           legacy=legacy)
     # Execute
@@ -351,8 +363,8 @@ def test_rho_reproduced_on_a_grid_large_enough_for_its_power():
     assert f["verdict"] == report.REPRODUCED
 
 
-def test_per_vs_uniform_figure_is_omitted_without_uniform_runs(tmp_path):
-    d = _fabricated_sweep(tmp_path, "rep", _paper_like, seeds=(0, 1))
+def test_per_vs_uniform_figure_is_omitted_without_uniform_runs(tmp_path, trial_configs):
+    d = _fabricated_sweep(tmp_path, trial_configs, "rep", _paper_like, seeds=(0, 1))
     rows = [r for r in report.load_rows(d) if r["replay.kind"] == "per"]
     names = report.figures(rows, report.configurations(rows), d, tmp_path / "figs")
     assert "per_vs_uniform.png" not in names and not (tmp_path / "figs" / "per_vs_uniform.png").exists()
@@ -380,8 +392,8 @@ def test_pareto_front_and_recommendation_on_a_known_table():
     assert [(p["protocol.K"], p["protocol.b"]) for p in front_u] == [(8, 8), (16, 8), (8, 64)]
 
 
-def test_advise_command_on_a_sweep(tmp_path, capsys):
-    d = _fabricated_sweep(tmp_path, "rep", _paper_like, seeds=(0,))
+def test_advise_command_on_a_sweep(tmp_path, trial_configs, capsys):
+    d = _fabricated_sweep(tmp_path, trial_configs, "rep", _paper_like, seeds=(0,))
     assert cli.main(["advise", str(d), "--target", "0.5"]) == 0
     out = capsys.readouterr().out
     assert "Pareto front" in out and "recommended:" in out
