@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-from pathlib import Path
 
 import psutil
 import pytest
@@ -24,7 +23,10 @@ from fedhub import config
 from fedhub.job import driver
 from fedhub.journal import experience
 
-RAY = str(Path(sys.executable).with_name("ray"))
+#: `ray start` run by this interpreter, as in test_sweep_ray.py: the `ray` script's shebang may
+#: name another venv's Python (a venv copied from another checkout), whose nodes would then
+#: import that checkout's code.
+RAY = [sys.executable, "-c", "import sys; from ray.scripts.scripts import main; sys.exit(main())"]
 
 pytestmark = [pytest.mark.slow, pytest.mark.fault]
 
@@ -43,7 +45,7 @@ def two_nodes(tmp_path):
     procs: list[subprocess.Popen] = []
 
     def start(*args: str, log: str) -> None:
-        procs.append(subprocess.Popen([RAY, "start", *args, *common], start_new_session=True,
+        procs.append(subprocess.Popen([*RAY, "start", *args, *common], start_new_session=True,
                                       stdout=open(tmp_path / log, "w"),  # noqa: SIM115
                                       stderr=subprocess.STDOUT, env=env))
 
