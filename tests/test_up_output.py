@@ -14,6 +14,7 @@ import time
 import pytest
 from support import SMOKE
 
+import fedhub
 from fedhub.commands import up
 from fedhub.journal import rundir
 
@@ -131,11 +132,10 @@ def test_output_drops_lines_once_the_stream_is_gone(monkeypatch):
 
 
 def test_resume_with_more_trains_that_many_rounds_beyond_those_done(tmp_path, start):
-    # Prepare: a finished 2-round run
+    # Prepare: a finished 2-round run (in this process: what `fedhub up --mode local --rounds 2`
+    # runs; the resume below is the command under test)
     run_dir = tmp_path / "run"
-    p = start(fedhub_up(run_dir, "--rounds", "2"), stdout=subprocess.DEVNULL,
-              stderr=subprocess.DEVNULL)
-    assert p.wait(timeout=TIMEOUT) == 0
+    fedhub.train(SMOKE, run_dir=run_dir, mode="local", rounds=2)
     # Execute: --more 2 on resume (not --rounds, which would be the new total)
     p = start([sys.executable, "-m", "fedhub", "up", "--resume", str(run_dir), "--more", "2",
                "--no-tui"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
