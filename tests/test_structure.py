@@ -8,6 +8,7 @@ import ast
 import re
 from pathlib import Path
 
+import pytest
 from support import ROOT  # a module global: the negative controls monkeypatch it
 
 MAX_FILE_LINES = 500
@@ -86,29 +87,34 @@ def privacy_violations(files) -> list[str]:
     return out
 
 
-def test_no_file_or_function_is_too_long():
-    # Prepare
+@pytest.fixture(scope="module")
+def violations() -> dict[str, set[str]]:
+    """The live violations of the real tree, found once for the three tests below (parsing
+    every file twice more was most of their time)."""
     files = _sources("fedhub", "actors")
-    # Execute
-    bad = {_key(v) for v in size_violations(files)}
-    # Assert
     assert len(files) > 50
-    assert sorted(bad - ALLOWED) == []
+    return {"size": {_key(v) for v in size_violations(files)},
+            "privacy": {_key(v) for v in privacy_violations(_sources("fedhub", "actors", "tests",
+                                                                     "ops"))}}
 
 
-def test_no_private_name_crosses_a_module():
-    # Prepare
-    files = _sources("fedhub", "actors", "tests", "ops")
-    # Execute
-    bad = {_key(v) for v in privacy_violations(files)}
+def test_no_file_or_function_is_too_long(violations):
+    # Prepare / Execute: every file of fedhub/ and actors/ (the fixture)
+    bad = violations["size"]
     # Assert
     assert sorted(bad - ALLOWED) == []
 
 
-def test_the_allowances_are_still_needed():
+def test_no_private_name_crosses_a_module(violations):
+    # Prepare / Execute: fedhub/, actors/, tests/ and ops/ (the fixture)
+    bad = violations["privacy"]
+    # Assert
+    assert sorted(bad - ALLOWED) == []
+
+
+def test_the_allowances_are_still_needed(violations):
     # Prepare / Execute: every allowance must name a live violation, so the list only shrinks
-    live = {_key(v) for v in [*size_violations(_sources("fedhub", "actors")),
-                              *privacy_violations(_sources("fedhub", "actors", "tests", "ops"))]}
+    live = violations["size"] | violations["privacy"]
     # Assert
     assert sorted(ALLOWED - live) == []
 
