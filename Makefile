@@ -6,8 +6,7 @@ STAMP := $(VENV)/.installed
 CONFIG ?= configs/quickstart.yaml
 ARGS ?=
 # Test processes (pytest-xdist): many tests wait on actor processes, so two share 2 cores well;
-# TEST_WORKERS=0 runs the suite in one process. pyproject.toml adds `--dist loadgroup`: tests that
-# share a module-scoped fixture (a training run) go to one worker (tests/conftest.py).
+# TEST_WORKERS=0 runs the suite in one process.
 TEST_WORKERS ?= 2
 
 .PHONY: up test lint bench venv clean

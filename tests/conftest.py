@@ -18,32 +18,6 @@ import support
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def pytest_collection_modifyitems(config, items):
-    """Tests that share a module-scoped fixture go to one xdist worker (`--dist loadgroup`, set
-    in pyproject.toml), so the fixture - often a whole training run - is built once, not once
-    per worker that happens to draw one of its tests. One group per fixture param (per world,
-    per config), so the params of one fixture still spread over the workers. Easy to overlook:
-    with plain `--dist load` a module fixture is silently rebuilt on every worker."""
-    for item in items:
-        info = getattr(item, "_fixtureinfo", None)
-        if info is None:
-            continue
-        callspec = getattr(item, "callspec", None)
-        shared = []
-        for name, defs in sorted(info.name2fixturedefs.items()):
-            if defs and defs[-1].scope in ("module", "class", "package"):
-                param = callspec.params.get(name) if callspec is not None else None
-                shared.append(name if param is None else f"{name}={param}")
-        if shared:  # no "]" or "@" in a group name: xdist would not read it as one
-            group = f"{item.path.name}:{','.join(shared)}".replace("]", ")").replace("@", "_")
-            item.add_marker(pytest.mark.xdist_group(group))
-    # Files with `slow` tests (10-25 s each) start first, whole files in their own order (so a
-    # module fixture is still built once): otherwise the alphabet leaves test_worlds_system's
-    # for last and one worker finishes them while the other idles.
-    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow_files)
-
-
 @pytest.fixture
 def procs():
     """`support.Processes` of this test: `procs.fedhub(...)`, `procs.run(...)`; all killed after."""
