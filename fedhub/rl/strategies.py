@@ -121,9 +121,8 @@ class Strategy:
 
     name: ClassVar[str] = ""
     stateful: ClassVar[bool] = False
-    #: The next model is a weighted mean of the updates (or a server step on that mean's
-    #: pseudo-gradient); only then may optimiser moments be averaged beside it
-    #: (`dqn.optimizer_state: federated`). A user's strategy says so itself.
+    #: The next model is a weighted mean of the updates (or a server step on it); only then may
+    #: optimiser moments be averaged beside it (`dqn.optimizer_state`). A user's says so itself.
     averages: ClassVar[bool] = False
     Params: ClassVar[type[BaseModel]] = _NoParams
 
@@ -443,9 +442,9 @@ class Aggregator:
         accepted, rejected = self.check.check(reference, updates, names)
         if moments is not None:  # an update whose moments cannot be averaged does not count
             ok = optstate.valid_rows(moments, n)
-            rejected += [{"index": i, "name": names[i], "reason": "bad_moments", "norm": None,
-                          "threshold": None} for i in accepted if not ok[i]]
-            rejected.sort(key=lambda r: r["index"])
+            rejected = sorted(rejected + [{"index": i, "name": names[i], "reason": "bad_moments",
+                                           "norm": None, "threshold": None}
+                                          for i in accepted if not ok[i]], key=lambda r: r["index"])
             accepted = [i for i in accepted if ok[i]]
         if not accepted:
             return Aggregated(None, [], rejected)
