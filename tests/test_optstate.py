@@ -130,31 +130,54 @@ def _moments_and_theta(run_dir) -> tuple[dict, dict]:
     return rundir.read_moments(d), rundir.read_global(d)[0]
 
 
-@pytest.mark.fault
-def test_a_server_killed_mid_commit_continues_the_state_bit_for_bit(tmp_path):
-    # Prepare: the smoke run federated in process mode, once straight through.
+def _federated_process_cfg():
     from fedhub.tools import crashpoints
 
-    cfg = crashpoints.job_config(support.SMOKE, "process", ["dqn.optimizer_state=federated"])
-    straight = tmp_path / "straight"
-    straight.mkdir()
-    driver.train(cfg, straight)
-    # Execute: the same run, the global server SIGKILLed inside its second state commit (it is
-    # restarted in place and restores θ and the moments from the last complete generation).
-    out = crashpoints.run_point(cfg, tmp_path / "killed", "state/write global.npz", 2, "sigkill")
+    return crashpoints.job_config(support.SMOKE, "process", ["dqn.optimizer_state=federated"])
+
+
+@pytest.fixture(scope="module")
+def straight_federated(tmp_path_factory):
+    """The smoke run federated in process mode, once straight through (read only)."""
+    run_dir = tmp_path_factory.mktemp("straight-federated")
+    driver.train(_federated_process_cfg(), run_dir)
+    return run_dir
+
+
+@pytest.mark.fault
+@pytest.mark.parametrize(("point", "nth", "action"), [
+    ("state/write global.npz", 2, "sigkill"),          # the global server, inside its commit
+    ("explog/write payload collected", 2, "exit"),     # a cluster head, while logging a round
+], ids=["server-commit", "cluster-head-log"])
+def test_a_killed_writer_continues_the_state_bit_for_bit(straight_federated, tmp_path, point,
+                                                          nth, action):
+    # Prepare
+    from fedhub.tools import crashpoints
+
+    cfg = _federated_process_cfg()
+    # Execute: the same run, the writer killed at the point (restarted in place; the server
+    # restores θ and the moments from the last complete generation, a cluster head rebuilds its
+    # round from the log and asks its learners again with the same state).
+    out = crashpoints.run_point(cfg, tmp_path / "killed", point, nth, action)
     # Assert: the kill happened, the run is whole, and θ and the moments are the straight run's
     # bit for bit; the step count is local_steps per learning round.
     assert out.fired and out.ok, out
     killed = next((tmp_path / "killed").glob("*/run"))
-    (m1, th1), (m2, th2) = _moments_and_theta(straight), _moments_and_theta(killed)
+    (m1, th1), (m2, th2) = _moments_and_theta(straight_federated), _moments_and_theta(killed)
     assert _max_diff(th1, th2) == 0.0 and _max_diff(m1, m2) == 0.0
-    learned = {r["round"] for r in support.rows(straight, "cluster") if r["td_loss"] is not None}
+    learned = {r["round"] for r in support.rows(straight_federated, "cluster")
+               if r["td_loss"] is not None}
     assert optstate.step(m1) == len(learned) * cfg.protocol.local_steps > 0
-    # Negative control: the same run with a fresh state each round ends elsewhere, no moments.
-    fresh = tmp_path / "fresh"
-    fresh.mkdir()
-    driver.train(crashpoints.job_config(support.SMOKE, "process"), fresh)
-    m3, th3 = _moments_and_theta(fresh)
+
+
+@pytest.mark.fault
+def test_without_federated_state_the_same_run_ends_elsewhere_and_stores_no_moments(
+        straight_federated, tmp_path):
+    # Negative control of the test above: a fresh state each round, otherwise the same run.
+    from fedhub.tools import crashpoints
+
+    driver.train(crashpoints.job_config(support.SMOKE, "process"), tmp_path)
+    th1, (m3, th3) = _moments_and_theta(straight_federated)[1], _moments_and_theta(tmp_path)
     assert m3 == {} and _max_diff(th1, th3) > 1e-4
 
 
