@@ -496,3 +496,30 @@ def test_header_shows_the_rounds_shape_as_fedhub_up_words_it(tmp_path):
     assert p.shape_text() == f"K={p.K} b={p.b} per step ×3 B={p.budget}"
     assert p.shape_text() in new.describe()
     assert "K=4 b=16 B=96" in old.describe()
+
+
+def test_ctrl_c_stops_the_monitor_even_while_it_holds_its_stop_events_lock():
+    # Prepare: the monitor's Ctrl-C handler installed; this thread holds the stop event's own
+    # lock, as it does for an instant on entering and leaving every `Event.wait` of the loop.
+    import signal
+    import threading
+
+    from fedhub.monitor import live
+
+    event = threading.Event()
+    stop = live._StopOrCtrlC(event)
+    with live._sigint_sets(stop):
+        with event._cond:  # CPython's Event keeps a Condition over a plain (non-reentrant) Lock
+            # Execute: SIGINT lands now. A handler that set the event would wait for that lock
+            # forever (this test would hang until its timeout); the handler only sets a flag.
+            signal.raise_signal(signal.SIGINT)
+        # Assert: the loop's next wait says stop at once, the event was never touched.
+        t0 = time.monotonic()
+        assert stop.hit and stop.wait(5.0) and time.monotonic() - t0 < 1.0
+        assert not event.is_set()
+    # Without Ctrl-C the wait lasts its timeout and says go on; the event still stops it.
+    other = live._StopOrCtrlC(threading.Event())
+    t0 = time.monotonic()
+    assert not other.wait(0.3) and time.monotonic() - t0 >= 0.3
+    other.event.set()
+    assert other.wait(5.0)

@@ -23,31 +23,56 @@ def watch(mon: Monitor, stop_event: threading.Event | None = None) -> Health:
     toggles the legend. Returns the last health."""
     stop_event = stop_event or threading.Event()
     keys = _KeyReader(stop_event, on_key=mon.key)
-    with _sigint_sets(stop_event), keys, Live(
+    stop = _StopOrCtrlC(stop_event)
+    with _sigint_sets(stop), keys, Live(
         console=mon.console, screen=True, auto_refresh=False,
         redirect_stdout=False, redirect_stderr=False,
     ) as live:
-        _refresh_loop(mon, live, stop_event)
+        _refresh_loop(mon, live, stop)
     return mon.health()
 
 
+class _StopOrCtrlC:
+    """The refresh loop's stop: the event ('q', the caller) or a Ctrl-C seen by the handler of
+    `_sigint_sets`, which only sets `hit`. Easy to overlook: a handler that sets the Event takes
+    the Event's lock, and when SIGINT lands while this thread holds that lock (entering or
+    leaving `Event.wait`) the handler waits for it forever: the monitor then never exits."""
+
+    def __init__(self, event: threading.Event):
+        self.event = event
+        self.hit = False
+
+    def wait(self, timeout: float) -> bool:
+        """True once stopped; waits at most `timeout`, noticing a Ctrl-C within 0.1 s."""
+        end = time.monotonic() + timeout
+        while not self.hit:
+            left = end - time.monotonic()
+            if left <= 0:
+                return self.event.is_set()
+            if self.event.wait(min(left, 0.1)):
+                return True
+        return True
+
+
 @contextlib.contextmanager
-def _sigint_sets(event: threading.Event) -> Iterator[None]:
-    """Ctrl-C sets `event` instead of raising mid-frame (which would cut a write in half)."""
+def _sigint_sets(stop: _StopOrCtrlC) -> Iterator[None]:
+    """Ctrl-C ends the loop at its next tick instead of raising mid-frame (which would cut a
+    write in half); the handler takes no lock (see `_StopOrCtrlC`)."""
     import signal
 
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, lambda *_: event.set())
+    previous = signal.signal(signal.SIGINT, lambda *_: setattr(stop, "hit", True))
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
 
 
-def _refresh_loop(mon: Monitor, live: Live, stop: threading.Event) -> None:
-    """Re-render when a file changed, the terminal was resized, or a second passed (ages, clock)."""
+def _refresh_loop(mon: Monitor, live: Live, stop) -> None:
+    """Re-render when a file changed, the terminal was resized, or a second passed (ages, clock),
+    until `stop.wait(period)` (`_StopOrCtrlC`, `_SessionWait`) says stop."""
     period = 1.0 / max(mon.refresh_per_second, 0.1)
     last_draw, last_key = 0.0, None
     while True:
