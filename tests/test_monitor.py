@@ -507,8 +507,8 @@ def test_ctrl_c_stops_the_monitor_even_while_it_holds_its_stop_events_lock():
     from fedhub.monitor import live
 
     event = threading.Event()
-    stop = live._StopOrCtrlC(event)
-    with live._sigint_sets(stop):
+    stop = live.StopOrCtrlC(event)
+    with live.sigint_stops(stop):
         with event._cond:  # CPython's Event keeps a Condition over a plain (non-reentrant) Lock
             # Execute: SIGINT lands now. A handler that set the event would wait for that lock
             # forever (this test would hang until its timeout); the handler only sets a flag.
@@ -518,7 +518,7 @@ def test_ctrl_c_stops_the_monitor_even_while_it_holds_its_stop_events_lock():
         assert stop.hit and stop.wait(5.0) and time.monotonic() - t0 < 1.0
         assert not event.is_set()
     # Without Ctrl-C the wait lasts its timeout and says go on; the event still stops it.
-    other = live._StopOrCtrlC(threading.Event())
+    other = live.StopOrCtrlC(threading.Event())
     t0 = time.monotonic()
     assert not other.wait(0.3) and time.monotonic() - t0 >= 0.3
     other.event.set()

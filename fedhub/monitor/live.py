@@ -23,8 +23,8 @@ def watch(mon: Monitor, stop_event: threading.Event | None = None) -> Health:
     toggles the legend. Returns the last health."""
     stop_event = stop_event or threading.Event()
     keys = _KeyReader(stop_event, on_key=mon.key)
-    stop = _StopOrCtrlC(stop_event)
-    with _sigint_sets(stop), keys, Live(
+    stop = StopOrCtrlC(stop_event)
+    with sigint_stops(stop), keys, Live(
         console=mon.console, screen=True, auto_refresh=False,
         redirect_stdout=False, redirect_stderr=False,
     ) as live:
@@ -32,9 +32,9 @@ def watch(mon: Monitor, stop_event: threading.Event | None = None) -> Health:
     return mon.health()
 
 
-class _StopOrCtrlC:
+class StopOrCtrlC:
     """The refresh loop's stop: the event ('q', the caller) or a Ctrl-C seen by the handler of
-    `_sigint_sets`, which only sets `hit`. Easy to overlook: a handler that sets the Event takes
+    `sigint_stops`, which only sets `hit`. Easy to overlook: a handler that sets the Event takes
     the Event's lock, and when SIGINT lands while this thread holds that lock (entering or
     leaving `Event.wait`) the handler waits for it forever: the monitor then never exits."""
 
@@ -55,9 +55,9 @@ class _StopOrCtrlC:
 
 
 @contextlib.contextmanager
-def _sigint_sets(stop: _StopOrCtrlC) -> Iterator[None]:
+def sigint_stops(stop: StopOrCtrlC) -> Iterator[None]:
     """Ctrl-C ends the loop at its next tick instead of raising mid-frame (which would cut a
-    write in half); the handler takes no lock (see `_StopOrCtrlC`)."""
+    write in half); the handler takes no lock (see `StopOrCtrlC`)."""
     import signal
 
     if threading.current_thread() is not threading.main_thread():
@@ -72,7 +72,7 @@ def _sigint_sets(stop: _StopOrCtrlC) -> Iterator[None]:
 
 def _refresh_loop(mon: Monitor, live: Live, stop) -> None:
     """Re-render when a file changed, the terminal was resized, or a second passed (ages, clock),
-    until `stop.wait(period)` (`_StopOrCtrlC`, `_SessionWait`) says stop."""
+    until `stop.wait(period)` (`StopOrCtrlC`, `_SessionWait`) says stop."""
     period = 1.0 / max(mon.refresh_per_second, 0.1)
     last_draw, last_key = 0.0, None
     while True:
