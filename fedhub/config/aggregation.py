@@ -90,10 +90,11 @@ def check_moments_averaged(cfg) -> None:
         raise RuleError("dqn.optimizer_state", f"federated carries Adam's moments across rounds; "
                         f"dqn.optimizer {cfg.dqn.optimizer!r} has none (use optimizer: adam, or "
                         f"optimizer_state: fresh)")
+    averaging = ", ".join(n for n, c in strategies.STRATEGIES.items() if c.averages)
     for level, sc in (("cluster", cfg.aggregation.cluster), ("global", cfg.aggregation.global_)):
         if not strategies.resolve(sc.name).averages:
             raise RuleError(f"aggregation.{level}.name",
                             f"got {sc.name!r}, which does not average its updates; "
                             "dqn.optimizer_state: federated averages the learners' Adam moments "
-                            "beside θ, so it needs an averaging strategy (fedavg, fedprox, "
-                            "fedadam, fedyogi, fedadagrad) or optimizer_state: fresh")
+                            f"beside θ, so it needs an averaging strategy ({averaging}) or "
+                            "optimizer_state: fresh")

@@ -17,8 +17,11 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, field_validator
 
+from fedhub.rl import optstate
+
 BACKENDS = ("bmm", "vmap")
 OPTIMIZERS = ("adam", "sgd")
+OPTIMIZER_STATES = optstate.KINDS
 
 
 
@@ -54,7 +57,7 @@ class DQNConfig(BaseModel):
     """discount factor"""
     optimizer: Literal["adam", "sgd"] = "adam"
     """local optimizer (sgd is plain, no momentum)"""
-    optimizer_state: Literal["fresh", "federated"] = "fresh"
+    optimizer_state: Literal[OPTIMIZER_STATES] = "fresh"
     """Adam's state across rounds: fresh every local update (the paper's protocol), or
     federated: the moments travel with θ and are averaged with it at both levels
     (`fedhub.rl.optstate`; needs optimizer adam and averaging strategies)"""

@@ -80,7 +80,7 @@ def check(state: Mapping[str, np.ndarray], theta: Mapping[str, np.ndarray]) -> N
             if a.shape != np.shape(ref):
                 raise ValueError(f"optimizer state: {part}/{k} has shape {a.shape}, the "
                                  f"parameter {np.shape(ref)}")
-            if not np.isfinite(a).all() or (part == "v" and (a < 0).any()):
+            if _bad_rows(f"{part}/{k}", a.reshape(1, -1))[0]:
                 raise ValueError(f"optimizer state: {part}/{k} is not finite"
                                  + (" and non-negative" if part == "v" else ""))
     if np.ndim(state[STEP]) != 0 or step(state) < 0:
@@ -93,12 +93,16 @@ def valid_rows(moments, n: int) -> np.ndarray:
     ok = np.ones(n, bool)
     if isinstance(moments, Mapping):
         for k, v in moments.items():
-            a = np.asarray(v).reshape(n, -1)
-            bad = ~np.isfinite(a)
-            if k.startswith("v/"):
-                bad |= a < 0
-            ok &= ~bad.any(1)
+            ok &= ~_bad_rows(k, np.asarray(v).reshape(n, -1))
         return ok
     for i, row in enumerate(moments):
         ok[i] = bool(valid_rows({k: np.asarray(v)[None] for k, v in row.items()}, 1)[0])
     return ok
+
+
+def _bad_rows(key: str, a: np.ndarray) -> np.ndarray:
+    """bool [rows] of a 2-d array of moments `key`: a value not finite, or a second moment < 0."""
+    bad = ~np.isfinite(a)
+    if key.startswith("v/"):
+        bad |= a < 0
+    return bad.any(1)
