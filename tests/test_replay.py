@@ -252,6 +252,36 @@ def test_per_batched_draws_and_weights_equal_the_per_item_reference_bit_for_bit(
     assert indices.flags.c_contiguous and weights.flags.c_contiguous
 
 
+def test_the_descent_takes_the_textbook_branch_on_every_tie_and_tiny_gap():
+    # Prepare: the cases where the batched descent's sign-bit choice could part from the
+    # textbook's `v >= left`: prefix values exactly on a partial sum (ties), empty subtrees
+    # (left sums of 0, v of 0), subnormal priorities (gaps below the smallest normal float),
+    # and the top of the mass.
+    tree = replay.SumTree(37)
+    leaves = np.zeros(37)
+    leaves[[3, 4, 9, 20, 21, 30]] = [0.5, 5e-324, 1e-310, 0.25, 2.5e-308, 1.0]
+    tree.set(np.arange(37), leaves)
+    values = tree.tree.tolist()
+    partial = np.cumsum(leaves)
+    prefix = np.concatenate([
+        [0.0, 5e-324, 1e-310, np.nextafter(tree.total, 0.0)],
+        partial[partial < tree.total],
+        np.nextafter(partial, 0.0), np.nextafter(partial, 2.0),
+        tree.tree[2:tree.n_leaves],  # every inner node's sum, as a residual-free prefix
+    ])
+    prefix = prefix[(prefix >= 0) & (prefix < tree.total)]
+    # Execute
+    found = tree.find(prefix)
+    # Assert: the per-item reference's leaf on every one of them, and never an empty leaf
+    expected = [_per_item_draw(values, tree.n_leaves, float(v)) for v in prefix]
+    for v, e, f in zip(prefix, expected, found.tolist(), strict=True):
+        if leaves[e] > 0:
+            assert f == e, f"prefix {v!r}: leaf {f}, the textbook walk's {e}"
+        else:  # rounding led the textbook into an empty leaf: the guarded redo stays left of it
+            assert leaves[f] > 0 and f < e, f"prefix {v!r}: leaf {f}"
+    assert sum(leaves[e] > 0 for e in expected) >= 20  # most cases are compared exactly
+
+
 @pytest.mark.parametrize("m", [1, 5, 40, 300, 5000])
 def test_batched_priority_updates_equal_per_item_updates(m):
     # Prepare: m updates with repeats into a 1000-leaf tree: small m takes the gathered path for

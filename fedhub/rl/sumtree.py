@@ -50,9 +50,9 @@ class SumTree:
                 continue
             node >>= 1
             child = node << 1
-            pair = np.take(self.tree, child, mode="clip")  # nodes are in range: no checks
+            pair = np.take(self.tree, child, mode="wrap")  # nodes are in range: no checks
             child += 1
-            pair += np.take(self.tree, child, mode="clip")
+            pair += np.take(self.tree, child, mode="wrap")
             self.tree[node] = pair
 
     def _recompute(self, lo: int) -> None:
@@ -84,7 +84,7 @@ class SumTree:
         Draws whose prefix values are close lie on neighbouring paths, so ordering the batch by
         prefix (e.g. stratum by stratum) makes each level's gather nearly sequential."""
         leaf = self._descend(v.copy(), guard=False)
-        q = np.take(self.tree, leaf + self.n_leaves, mode="clip")
+        q = np.take(self.tree, leaf + self.n_leaves, mode="wrap")
         # Rounding can push v a hair past a subtree's sum into an empty leaf (e.g. v just below
         # the total, with zero leaves at the end). Rare: redo those with the guarded descent.
         empty = q <= 0
@@ -98,15 +98,43 @@ class SumTree:
 
         Per level: the left child's sum; go right where v >= it, subtracting it there (v - 0 = v
         where going left, so this is exactly the per-item textbook arithmetic)."""
+        if guard:
+            return self._descend_guarded(v)
+        # The choice is taken from the sign bit of d = v - left as an int64 mask, so no step
+        # mixes dtypes (numpy casts a bool operand through a buffer: 2-3x the cost of the step).
+        # With gradual underflow v - left is never 0 unless v == left, so the sign of d is set
+        # exactly where v < left: the textbook's comparison, bit for bit.
+        tree = self.tree
+        child = np.full(v.shape, 2, dtype=np.int64)  # the root's left child
+        left = np.empty(v.shape, dtype=np.float64)
+        d = np.empty(v.shape, dtype=np.float64)
+        right = np.empty(v.shape, dtype=np.int64)
+        left_bits, d_bits = left.view(np.int64), d.view(np.int64)
+        for level in range(self.depth):
+            np.take(tree, child, out=left, mode="wrap")  # nodes are in range: no checks
+            np.subtract(v, left, out=d)
+            np.invert(d_bits, out=right)
+            np.right_shift(right, 63, out=right)  # -1 where v >= left (go right), else 0
+            np.bitwise_and(left_bits, right, out=left_bits)  # left where going right, else +0.0
+            np.subtract(v, left, out=v)
+            np.subtract(child, right, out=child)  # the child taken
+            if level + 1 < self.depth:
+                np.add(child, child, out=child)  # its left child
+        if self.depth == 0:
+            child[:] = 1  # a one-leaf tree: the root is the leaf
+        return child - self.n_leaves
+
+    def _descend_guarded(self, v: np.ndarray) -> np.ndarray:
+        """`_descend` that never steps into an empty right subtree (the rare redo of draws that
+        rounding pushed into an empty leaf)."""
         node = np.ones(v.shape, dtype=np.int64)
         left_sum = np.empty(v.shape, dtype=np.float64)
         right = np.empty(v.shape, dtype=np.bool_)
         for _ in range(self.depth):
             node <<= 1  # the left child
-            np.take(self.tree, node, out=left_sum, mode="clip")  # nodes are in range: no checks
+            np.take(self.tree, node, out=left_sum, mode="wrap")
             np.greater_equal(v, left_sum, out=right)
-            if guard:  # never step into an empty right subtree
-                right &= np.take(self.tree, node + 1) > 0
+            right &= np.take(self.tree, node + 1) > 0
             left_sum *= right
             v -= left_sum
             node += right
