@@ -41,7 +41,7 @@ class GlobalServer:
     def __init__(self, cfg: Config | dict, spec: dict, cluster_heads: list | None = None,
                  run_dir: str | None = None):
         from fedhub.protocol.scheduler import Scheduler
-        from fedhub.rl import dqn
+        from fedhub.rl import policy  # θ's initialisation without torch: the server never trains
 
         self.cfg = cfg = section_of(Config, cfg)
         self.spec = spec
@@ -53,7 +53,7 @@ class GlobalServer:
                                    energy_aware=p.energy_aware_leach,
                                    explorer_procs=top.explorer_procs)
         seed = int(np.random.default_rng([self.seed, _TAG_INIT]).integers(2**31))
-        self.theta = dqn.init_params(int(spec["obs_dim"]), int(spec["n_actions"]),
+        self.theta = policy.init_params(int(spec["obs_dim"]), int(spec["n_actions"]),
                                      cfg.dqn.hidden, seed, dueling=cfg.dqn.dueling)
         self.target = {k: v.copy() for k, v in self.theta.items()}
         # `dqn.optimizer_state: federated`: the learners' Adam state travels and is committed

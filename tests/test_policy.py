@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from support import ROOT
 
 from fedhub.rl import policy
 
@@ -63,3 +64,44 @@ def test_policy_import_does_not_import_torch():
     )
     # Assert
     assert out.stdout.strip() == "False"
+
+
+def test_the_global_server_is_built_without_torch():
+    # Prepare: a fresh interpreter, as a Ray worker (which preloads nothing) builds the server
+    code = ("import sys\n"
+            "from fedhub import config\n"
+            "from fedhub.actors.global_server import GlobalServer\n"
+            "GlobalServer(config.load('configs/smoke.yaml'), {'obs_dim': 12, 'n_actions': 11})\n"
+            "print('torch' in sys.modules)")
+    # Execute
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         check=True, cwd=ROOT)
+    # Assert: θ's initialisation is numpy's; only the Learners import torch
+    assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("lead", [(7,), (5, 8), (2, 3, 4)])
+def test_td_abs_does_not_depend_on_the_leading_shape(lead):
+    # Prepare: the same transitions as [R, b] (a diagnostic's draws) and as one flat batch
+    rng = np.random.default_rng(len(lead))
+    theta, target = (dqn_free_params(rng) for _ in range(2))
+    n = int(np.prod(lead))
+    flat = {"obs": rng.normal(size=(n, 6)).astype(np.float32),
+            "next_obs": rng.normal(size=(n, 6)).astype(np.float32),
+            "action": rng.integers(0, 3, n), "reward": rng.normal(size=n).astype(np.float32),
+            "done": rng.random(n) < 0.2, "discount": rng.random(n).astype(np.float32)}
+    shaped = {c: v.reshape(*lead, *v.shape[1:]) for c, v in flat.items()}
+    # Execute
+    td = policy.td_abs(theta, target, shaped, 0.99)
+    # Assert: bit for bit the flat batch's values, in the caller's shape
+    assert td.shape == lead and td.dtype == np.float32
+    np.testing.assert_array_equal(td.reshape(-1), policy.td_abs(theta, target, flat, 0.99))
+    y = flat["reward"] + flat["discount"] * (1 - flat["done"]) * np.take_along_axis(
+        policy.q_values(target, flat["next_obs"]),
+        policy.q_values(theta, flat["next_obs"]).argmax(-1)[:, None], -1)[:, 0]
+    q_sa = np.take_along_axis(policy.q_values(theta, flat["obs"]), flat["action"][:, None], -1)[:, 0]
+    np.testing.assert_allclose(td.reshape(-1), np.abs(q_sa - y), rtol=1e-5, atol=1e-6)
+
+
+def dqn_free_params(rng):
+    return policy.init_params(6, 3, (16,), seed=int(rng.integers(1 << 30)))

@@ -27,6 +27,7 @@ from torch import nn
 
 from fedhub.rl import optstate, policy
 from fedhub.rl.dqn_config import BACKENDS, OPTIMIZERS, DQNConfig  # noqa: F401 (re-exported)
+from fedhub.rl.policy import init_params, layer_sizes, n_params, td_abs  # noqa: F401 (re-exported)
 
 Params = dict[str, np.ndarray]
 
@@ -38,48 +39,6 @@ class UpdateResult(NamedTuple):
     td_abs: np.ndarray  # float32 [K, b]: |δ| of each sampled transition under θ (before any step)
     loss: np.ndarray  # float32 [K]: each learner's IS-weighted TD loss under θ (before any step)
     moments: Params | None = None  # stacked [K, ...] `m/<name>`, `v/<name>` after the last step
-
-
-def layer_sizes(obs_dim: int, n_actions: int, hidden) -> list[int]:
-    return [int(obs_dim), *(int(h) for h in hidden), int(n_actions)]
-
-
-def init_params(obs_dim: int, n_actions: int, hidden=(128, 128), seed: int = 0,
-                dueling: bool = False) -> Params:
-    """Fresh Q-network parameters, U(-1/√fan_in, 1/√fan_in) like torch's nn.Linear default
-    (a dueling value head is drawn after the l-chain, which is the same as without it)."""
-    rng = np.random.default_rng(seed)
-    sizes = layer_sizes(obs_dim, n_actions, hidden)
-    params: Params = {}
-    for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-        bound = 1.0 / math.sqrt(fan_in)
-        params[f"l{i}.weight"] = rng.uniform(-bound, bound, (fan_out, fan_in)).astype(np.float32)
-        params[f"l{i}.bias"] = rng.uniform(-bound, bound, (fan_out,)).astype(np.float32)
-    if dueling:
-        bound = 1.0 / math.sqrt(sizes[-2])
-        params["v.weight"] = rng.uniform(-bound, bound, (1, sizes[-2])).astype(np.float32)
-        params["v.bias"] = rng.uniform(-bound, bound, (1,)).astype(np.float32)
-    return params
-
-
-def n_params(params: Params) -> int:
-    """Scalar parameter count of one network (for E_train / E_comm)."""
-    return int(sum(v.size for v in params.values()))
-
-
-def td_abs(theta: Params, target: Params, data: dict[str, np.ndarray], gamma: float, double_dqn: bool = True) -> np.ndarray:
-    """|δ| of transitions (any leading shape) under the current networks, numpy only (diagnostics:
-    the high-TD subset T_p, KER, KTC)."""
-    q = policy.q_values(theta, data["obs"])
-    action = np.asarray(data["action"], dtype=np.int64)
-    q_sa = np.take_along_axis(q, action[..., None], axis=-1)[..., 0]
-    q_next_target = policy.q_values(target, data["next_obs"])
-    a_star = (policy.q_values(theta, data["next_obs"]) if double_dqn else q_next_target).argmax(-1)
-    next_v = np.take_along_axis(q_next_target, a_star[..., None], axis=-1)[..., 0]
-    not_done = 1.0 - np.asarray(data["done"], dtype=np.float32)
-    discount = np.asarray(data["discount"], np.float32) if "discount" in data else np.float32(gamma)
-    y = np.asarray(data["reward"], dtype=np.float32) + discount * not_done * next_v
-    return np.abs(q_sa - y).astype(np.float32)
 
 
 # ---- torch plumbing -----------------------------------------------------------------------------

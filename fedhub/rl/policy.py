@@ -1,4 +1,5 @@
-"""Acting with a Q-network in pure numpy: explorers import this and never pay for torch.
+"""The Q-network in pure numpy: its parameters, acting with it, and its TD errors. Explorers,
+the global server (θ's initialisation) and the diagnostics import this and never pay for torch.
 
 Params follow the fedhub convention (docs/internals.md): a flat dict of float32 arrays
 ``l{i}.weight`` [out, in] and ``l{i}.bias`` [out], layers Linear -> ReLU -> ... -> Linear.
@@ -9,6 +10,7 @@ Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a'). The keys say which kind a network i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -89,3 +91,52 @@ def linear_epsilon(round: int, start: float = 1.0, end: float = 0.05, decay_roun
     frac = min(max(round / decay_rounds, 0.0), 1.0)
     return float(start + frac * (end - start))
 
+
+# ---- parameters and TD errors ------------------------------------------------------------------
+
+
+def layer_sizes(obs_dim: int, n_actions: int, hidden) -> list[int]:
+    """The widths of the l-chain: obs_dim, the hidden layers, n_actions."""
+    return [int(obs_dim), *(int(h) for h in hidden), int(n_actions)]
+
+
+def init_params(obs_dim: int, n_actions: int, hidden=(128, 128), seed: int = 0,
+                dueling: bool = False) -> Params:
+    """Fresh Q-network parameters, U(-1/√fan_in, 1/√fan_in) like torch's nn.Linear default
+    (a dueling value head is drawn after the l-chain, which is the same as without it)."""
+    rng = np.random.default_rng(seed)
+    sizes = layer_sizes(obs_dim, n_actions, hidden)
+    params: Params = {}
+    for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        bound = 1.0 / math.sqrt(fan_in)
+        params[f"l{i}.weight"] = rng.uniform(-bound, bound, (fan_out, fan_in)).astype(np.float32)
+        params[f"l{i}.bias"] = rng.uniform(-bound, bound, (fan_out,)).astype(np.float32)
+    if dueling:
+        bound = 1.0 / math.sqrt(sizes[-2])
+        params["v.weight"] = rng.uniform(-bound, bound, (1, sizes[-2])).astype(np.float32)
+        params["v.bias"] = rng.uniform(-bound, bound, (1,)).astype(np.float32)
+    return params
+
+
+def n_params(params: Params) -> int:
+    """Scalar parameter count of one network (for E_train / E_comm)."""
+    return int(sum(v.size for v in params.values()))
+
+
+def td_abs(theta: Params, target: Params, data: dict[str, np.ndarray], gamma: float, double_dqn: bool = True) -> np.ndarray:
+    """|δ| of transitions (any leading shape) under the current networks, numpy only (diagnostics:
+    the high-TD subset T_p, KER, KTC)."""
+    # One matrix product per layer over all rows: numpy runs a [R, b, d] batch as R small ones
+    # (b = 8: twice the time of the same rows as one [R·b, d] matrix).
+    lead = np.shape(data["action"])
+    flat = {c: np.asarray(v).reshape(-1, *np.shape(v)[len(lead):]) for c, v in data.items()}
+    q = q_values(theta, flat["obs"])
+    action = flat["action"].astype(np.int64, copy=False)
+    q_sa = np.take_along_axis(q, action[:, None], axis=-1)[:, 0]
+    q_next_target = q_values(target, flat["next_obs"])
+    a_star = (q_values(theta, flat["next_obs"]) if double_dqn else q_next_target).argmax(-1)
+    next_v = np.take_along_axis(q_next_target, a_star[:, None], axis=-1)[:, 0]
+    not_done = 1.0 - flat["done"].astype(np.float32)
+    discount = flat["discount"].astype(np.float32) if "discount" in flat else np.float32(gamma)
+    y = flat["reward"].astype(np.float32) + discount * not_done * next_v
+    return np.abs(q_sa - y).astype(np.float32).reshape(lead)
