@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import psutil
 import pytest
 import ray
 from support import ROOT, SMOKE
@@ -29,12 +30,20 @@ def test_ray_mode_gives_the_same_metrics_as_local_mode(tmp_path, smoke_run):
     # Prepare: no ray address, so the run starts its own local Ray instance.
     assert not ray.is_initialized()
     cfg = config.load(SMOKE, ["runtime.mode=ray"])
+    idle = []  # Ray workers started ahead that no actor uses (fedhub's own instance has none)
+
+    def on_round(rep):
+        if rep.round == 1:
+            idle.extend(p.name() for p in psutil.Process().children(recursive=True)
+                        if p.name().startswith("ray::IDLE"))
+
     # Execute
-    summary = driver.train(cfg, tmp_path)
+    summary = driver.train(cfg, tmp_path, on_round=on_round)
     # Assert: identical rows (wall-clock fields aside), and Ray was stopped at the end.
     assert summary["rounds"] == cfg.run.rounds and summary["mode"] == "ray"
     assert _rows(tmp_path) == _rows(smoke_run) and len(_rows(tmp_path)) > 0
     assert not ray.is_initialized()
+    assert idle == [] and "RAY_prestart_worker_first_driver" not in os.environ
     started = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert {e["name"] for e in started if e["kind"] == "actor_started"} >= {
         "global-server", "cluster-head-c0", "cluster-head-c1", "explorer-c0-0", "learner-c1-1"}

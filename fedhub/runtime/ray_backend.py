@@ -30,6 +30,7 @@ them from the config's `placement:` section (fedhub.actors.topology). Actors res
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 import shutil
@@ -68,6 +69,28 @@ _open_system: RaySystem | None = None
 # ---------------------------------------------------------------------------------------------
 # The system (driver side)
 # ---------------------------------------------------------------------------------------------
+
+
+#: Ray's setting (read from the environment by the processes `ray.init` starts) that makes it
+#: start one idle worker per CPU for the first driver. fedhub's actors never run on them (each
+#: gets a worker started for it), so on a 2-core box they only take CPU from the start-up:
+#: measured paired over five runs each, smoke's start-up whole 0.89x without them.
+_PRESTART = "RAY_prestart_worker_first_driver"
+
+
+@contextlib.contextmanager
+def _no_prestarted_workers():
+    """Start a local Ray instance without prestarted idle workers (a user's own setting wins).
+    An environment variable rather than `_system_config`: a Ray release that does not know the
+    setting ignores it, where an unknown `_system_config` key stops its GCS."""
+    if _PRESTART in os.environ:
+        yield
+        return
+    os.environ[_PRESTART] = "0"
+    try:
+        yield
+    finally:
+        os.environ.pop(_PRESTART, None)
 
 
 class RaySystem(System):
@@ -109,8 +132,9 @@ class RaySystem(System):
                 # A private temp dir (short: Ray's unix socket paths live in it), removed at
                 # close, so runs leave no session dirs behind in /tmp/ray.
                 self._ray_tmp = tempfile.mkdtemp(prefix="fedhub-ray-")
-                ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1,
-                         _temp_dir=self._ray_tmp, **kw)
+                with _no_prestarted_workers():
+                    ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1,
+                             _temp_dir=self._ray_tmp, **kw)
             else:
                 ray.init(address=ray_address, **kw)
         self.client = RayClient(self.namespace, driver=True)
