@@ -4,6 +4,7 @@ event sink, and `RayClient` (futures over Ray object refs, broadcasts put once).
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import itertools
 import os
@@ -129,15 +130,29 @@ def _count_start(spec: dict, reconstructed: bool) -> int:
 
 class EventSink:
     """Events that actors emit (`rt.emit` inside an actor), until the driver's watcher takes
-    them and writes them to the run dir."""
+    them and writes them to the run dir. An async Ray actor: `take` waits (up to `wait_s`) for
+    an event to arrive while `put`s go on, so the watcher need not ask in a loop (asking every
+    20 ms kept 0.2 of a core busy in the sink and the driver of an idle run)."""
 
     def __init__(self):
         self.events: list[dict] = []
+        self.arrived = asyncio.Event()
 
-    def put(self, ev: dict) -> None:
+    async def put(self, ev: dict) -> None:
         self.events.append(ev)
+        self.arrived.set()
 
-    def take(self) -> list[dict]:
+    async def wake(self) -> None:
+        """End a waiting `take` now (the watcher is stopping)."""
+        self.arrived.set()
+
+    async def take(self, wait_s: float = 0.0) -> list[dict]:
+        if not self.events and wait_s > 0:
+            self.arrived.clear()
+            try:
+                await asyncio.wait_for(self.arrived.wait(), wait_s)
+            except asyncio.TimeoutError:
+                pass
         out, self.events = self.events, []
         return out
 

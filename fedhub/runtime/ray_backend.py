@@ -273,8 +273,8 @@ class RaySystem(System):
                         sent[name] = now
             last_pass = now
             self._judge_probes(waiting, sent, now, limit)
-            if None not in probes.values():
-                probes[self._sink.take.remote()] = None
+            if None not in probes.values():  # the sink answers when an event arrives
+                probes[self._sink.take.remote(self.heartbeat_interval)] = None
             restarting = False
             with self._lock:
                 for name, actor in self._actors.items():
@@ -295,8 +295,11 @@ class RaySystem(System):
                         probes[actor._fedhub_info.remote()] = (name, rec.restarts,
                                                                rec.state == "restarting")
                         sent[name] = now
-            ready, _ = ray.wait(list(probes), num_returns=len(probes),
+            # Awake at the first answer (a death, an event), then take every answer there is.
+            ready, _ = ray.wait(list(probes), num_returns=1,
                                 timeout=_RESTART_PROBE_S if restarting else self.heartbeat_interval)
+            if ready:
+                ready, _ = ray.wait(list(probes), num_returns=len(probes), timeout=0)
             changed = False
             for ref in ready:
                 probe = probes.pop(ref)
@@ -423,6 +426,8 @@ class RaySystem(System):
                 return
             self.closed = True
         self._stop.set()
+        with contextlib.suppress(Exception):
+            self._sink.wake.remote()  # the watcher may be waiting on the sink's take
         self._watcher.join(timeout=5)
         for actor in self._actors.values():
             try:
