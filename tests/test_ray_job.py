@@ -17,6 +17,7 @@ from support import ROOT, SMOKE
 
 from fedhub import config
 from fedhub.job import driver
+from fedhub.runtime import ray_backend
 
 VOLATILE = {"t", "round_time_s"}
 
@@ -43,7 +44,7 @@ def test_ray_mode_gives_the_same_metrics_as_local_mode(tmp_path, smoke_run):
     assert summary["rounds"] == cfg.run.rounds and summary["mode"] == "ray"
     assert _rows(tmp_path) == _rows(smoke_run) and len(_rows(tmp_path)) > 0
     assert not ray.is_initialized()
-    assert idle == [] and "RAY_prestart_worker_first_driver" not in os.environ
+    assert idle == [] and not set(ray_backend.RAY_ENV) & set(os.environ)
     started = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert {e["name"] for e in started if e["kind"] == "actor_started"} >= {
         "global-server", "cluster-head-c0", "cluster-head-c1", "explorer-c0-0", "learner-c1-1"}

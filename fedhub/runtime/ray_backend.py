@@ -71,26 +71,29 @@ _open_system: RaySystem | None = None
 # ---------------------------------------------------------------------------------------------
 
 
-#: Ray's setting (read from the environment by the processes `ray.init` starts) that makes it
-#: start one idle worker per CPU for the first driver. fedhub's actors never run on them (each
-#: gets a worker started for it), so on a 2-core box they only take CPU from the start-up:
-#: measured paired over five runs each, smoke's start-up whole 0.89x without them.
-_PRESTART = "RAY_prestart_worker_first_driver"
+#: Ray settings for a local Ray instance of fedhub's own, given as environment variables to the
+#: processes `ray.init` starts (a user's own setting of the same name wins):
+#: - no idle workers started ahead for the first driver: fedhub's actors never run on them (each
+#:   gets a worker started for it), so on a 2-core box they only took CPU from the start-up
+#:   (smoke's start-up 0.89x without them, paired over five runs each). Tried and left out:
+#:   `RAY_timeout_ms_task_wait_for_death_info=100` fails a call in flight to a killed actor
+#:   after ~0.5 s instead of ~1.5 s, but a 30-round kill=1/s chaos run then took 21.6x its clean
+#:   run against 4.6x without it, one run each (docs/benchmarks.md, "Ray mode").
+RAY_ENV = {"RAY_prestart_worker_first_driver": "0"}
 
 
 @contextlib.contextmanager
-def _no_prestarted_workers():
-    """Start a local Ray instance without prestarted idle workers (a user's own setting wins).
-    An environment variable rather than `_system_config`: a Ray release that does not know the
-    setting ignores it, where an unknown `_system_config` key stops its GCS."""
-    if _PRESTART in os.environ:
-        yield
-        return
-    os.environ[_PRESTART] = "0"
+def _ray_settings():
+    """`RAY_ENV` in this process's environment while a local Ray instance starts. Environment
+    variables rather than `_system_config`: a Ray release that does not know a setting ignores
+    it, where an unknown `_system_config` key stops its GCS."""
+    added = {k: v for k, v in RAY_ENV.items() if k not in os.environ}
+    os.environ.update(added)
     try:
         yield
     finally:
-        os.environ.pop(_PRESTART, None)
+        for k in added:
+            os.environ.pop(k, None)
 
 
 class RaySystem(System):
@@ -132,7 +135,7 @@ class RaySystem(System):
                 # A private temp dir (short: Ray's unix socket paths live in it), removed at
                 # close, so runs leave no session dirs behind in /tmp/ray.
                 self._ray_tmp = tempfile.mkdtemp(prefix="fedhub-ray-")
-                with _no_prestarted_workers():
+                with _ray_settings():
                     ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1,
                              _temp_dir=self._ray_tmp, **kw)
             else:
