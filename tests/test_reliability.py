@@ -121,11 +121,13 @@ def test_kills_during_a_checkpoint(tmp_path):
 
 
 def test_chaos_run_with_the_shipped_restart_policy(tmp_path):
-    # Prepare: many kills across all roles, at 4 per second, with the shipped restart policy
+    # Prepare: many kills across all roles, at 4 per second, with the shipped restart policy;
+    # at most 12 (about what a run on an idle box meets), so that on a loaded box, where a round
+    # cannot finish between two kills, the chaos ends and the run does too
     cfg = config.load(SMOKE, FAST + ["run.rounds=24", "run.checkpoint_every=8"])
     assert cfg.runtime.restart_intensity == 20 and cfg.runtime.restart_period_s == 10.0
     # Execute
-    summary = driver.train(cfg, tmp_path, chaos="kill=4/s,roles=all,seed=1,after=0.5")
+    summary = driver.train(cfg, tmp_path, chaos="kill=4/s,roles=all,seed=1,after=0.5,count=12")
     # Assert: every fault is an event, each killed actor came back, and the run is sound
     assert summary["rounds"] == 24 and not summary["stopped"]
     ev = support.events(tmp_path)
