@@ -105,24 +105,21 @@ class SumTree:
         # With gradual underflow v - left is never 0 unless v == left, so the sign of d is set
         # exactly where v < left: the textbook's comparison, bit for bit.
         tree = self.tree
-        child = np.full(v.shape, 2, dtype=np.int64)  # the root's left child
+        node = np.ones(v.shape, dtype=np.int64)  # the root
         left = np.empty(v.shape, dtype=np.float64)
         d = np.empty(v.shape, dtype=np.float64)
         right = np.empty(v.shape, dtype=np.int64)
         left_bits, d_bits = left.view(np.int64), d.view(np.int64)
-        for level in range(self.depth):
-            np.take(tree, child, out=left, mode="wrap")  # nodes are in range: no checks
+        for _ in range(self.depth):
+            np.add(node, node, out=node)  # the left child
+            np.take(tree, node, out=left, mode="wrap")  # nodes are in range: no checks
             np.subtract(v, left, out=d)
             np.invert(d_bits, out=right)
             np.right_shift(right, 63, out=right)  # -1 where v >= left (go right), else 0
             np.bitwise_and(left_bits, right, out=left_bits)  # left where going right, else +0.0
             np.subtract(v, left, out=v)
-            np.subtract(child, right, out=child)  # the child taken
-            if level + 1 < self.depth:
-                np.add(child, child, out=child)  # its left child
-        if self.depth == 0:
-            child[:] = 1  # a one-leaf tree: the root is the leaf
-        return child - self.n_leaves
+            np.subtract(node, right, out=node)  # the child taken
+        return node - self.n_leaves
 
     def _descend_guarded(self, v: np.ndarray) -> np.ndarray:
         """`_descend` that never steps into an empty right subtree (the rare redo of draws that
