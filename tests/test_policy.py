@@ -84,7 +84,7 @@ def test_the_global_server_is_built_without_torch():
 def test_td_abs_does_not_depend_on_the_leading_shape(lead):
     # Prepare: the same transitions as [R, b] (a diagnostic's draws) and as one flat batch
     rng = np.random.default_rng(len(lead))
-    theta, target = (dqn_free_params(rng) for _ in range(2))
+    theta, target = (_numpy_params(rng) for _ in range(2))
     n = int(np.prod(lead))
     flat = {"obs": rng.normal(size=(n, 6)).astype(np.float32),
             "next_obs": rng.normal(size=(n, 6)).astype(np.float32),
@@ -103,5 +103,5 @@ def test_td_abs_does_not_depend_on_the_leading_shape(lead):
     np.testing.assert_allclose(td.reshape(-1), np.abs(q_sa - y), rtol=1e-5, atol=1e-6)
 
 
-def dqn_free_params(rng):
+def _numpy_params(rng):
     return policy.init_params(6, 3, (16,), seed=int(rng.integers(1 << 30)))
