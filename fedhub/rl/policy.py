@@ -129,7 +129,8 @@ def td_abs(theta: Params, target: Params, data: dict[str, np.ndarray], gamma: fl
     # One matrix product per layer over all rows: numpy runs a [R, b, d] batch as R small ones
     # (b = 8: twice the time of the same rows as one [R·b, d] matrix).
     lead = np.shape(data["action"])
-    flat = {c: np.asarray(v).reshape(-1, *np.shape(v)[len(lead):]) for c, v in data.items()}
+    flat = {c: np.asarray(data[c]).reshape(-1, *np.shape(data[c])[len(lead):])
+            for c in ("obs", "next_obs", "action", "reward", "done", "discount") if c in data}
     q = q_values(theta, flat["obs"])
     action = flat["action"].astype(np.int64, copy=False)
     q_sa = np.take_along_axis(q, action[:, None], axis=-1)[:, 0]

@@ -83,23 +83,21 @@ class SumTree:
 
         Draws whose prefix values are close lie on neighbouring paths, so ordering the batch by
         prefix (e.g. stratum by stratum) makes each level's gather nearly sequential."""
-        leaf = self._descend(v.copy(), guard=False)
+        leaf = self._descend(v.copy())
         q = np.take(self.tree, leaf + self.n_leaves, mode="wrap")
         # Rounding can push v a hair past a subtree's sum into an empty leaf (e.g. v just below
         # the total, with zero leaves at the end). Rare: redo those with the guarded descent.
         empty = q <= 0
         if empty.any():
-            leaf[empty] = self._descend(v[empty], guard=True)
+            leaf[empty] = self._descend_guarded(v[empty])
             q[empty] = np.take(self.tree, leaf[empty] + self.n_leaves)
         return leaf, q
 
-    def _descend(self, v: np.ndarray, guard: bool) -> np.ndarray:
+    def _descend(self, v: np.ndarray) -> np.ndarray:
         """The leaf each v falls in, one level of the whole batch at a time (v is consumed).
 
         Per level: the left child's sum; go right where v >= it, subtracting it there (v - 0 = v
         where going left, so this is exactly the per-item textbook arithmetic)."""
-        if guard:
-            return self._descend_guarded(v)
         # The choice is taken from the sign bit of d = v - left as an int64 mask, so no step
         # mixes dtypes (numpy casts a bool operand through a buffer: 2-3x the cost of the step).
         # With gradual underflow v - left is never 0 unless v == left, so the sign of d is set
