@@ -26,7 +26,7 @@ import contextlib
 
 import numpy as np
 
-from fedhub.actors.learner import update_data
+from fedhub.actors.learner import update_data, update_sources
 from fedhub.actors.messages import (
     ClusterRound,
     Collected,
@@ -100,6 +100,7 @@ class ClusterHead:
         meta = {k: np.dtype(v) for k, v in spec["meta"].items()}
         episode = {k: np.dtype(v) for k, v in spec["episode"].items()}
         self.n_step = cfg.dqn.n_step
+        self._update_columns = sorted(set(update_sources(self.n_step).values()))  # what a draw reads
         self.schema = replay.transition_schema(int(spec["obs_dim"]), meta, episode, self.n_step)
 
         def make_buffer():
@@ -324,7 +325,7 @@ class ClusterHead:
         rng = np.random.default_rng([self.seed, self.cluster, t, _TAG_SAMPLE])
         p = self.cfg.protocol
         per = rules.minibatches_per_update(p.local_steps, p.minibatches)
-        s = self.buffer.sample(self.b, rng, k=self.K * per)
+        s = self.buffer.sample(self.b, rng, k=self.K * per, columns=self._update_columns)
         # A learner's minibatches side by side: indices, weights and columns [K, per·b, ...].
         indices, is_weights = (a.reshape(self.K, per * self.b) for a in (s.indices, s.weights))
         bounds = np.cumsum([0, *shares(self.K, min(len(self.learners), self.K))])
@@ -411,11 +412,11 @@ class ClusterHead:
         p = self.cfg.protocol
         draws = metrics.n_pool_draws(self.b, p.diag_samples)
         rng = np.random.default_rng([self.seed, self.cluster, int(round_), _TAG_DIAG])
-        s = self.buffer.sample(self.b, rng, k=draws)
+        s = self.buffer.sample(self.b, rng, k=draws, columns=self._update_columns)
         data = update_data(s.data, self.n_step)
         [td] = self._gather([lambda: self.learners[0].td_abs.remote(theta, target, data)], "learner",
                             int(round_))
-        cols = self.buffer.gather(np.arange(n))
+        cols = self.buffer.rows()
         labels = envs.key_labels(self.cfg.env.name, cols, stage,
                                  world=self.cfg.env.world_options(), **self.cfg.env.params)
         k, c, size = metrics.ker_ktc(s.indices, np.asarray(td).reshape(s.indices.shape),

@@ -23,13 +23,16 @@ NSTEP_UPDATE_COLUMNS = {"obs": "obs", "action": "action", "reward": "ret_n", "ne
                         "done": "done_n", "discount": "discount_n"}
 
 
+def update_sources(n_step: int) -> dict[str, str]:
+    """The update's input name -> the replay column it is read from (`update_data`)."""
+    return {c: c for c in UPDATE_COLUMNS} if int(n_step) <= 1 else dict(NSTEP_UPDATE_COLUMNS)
+
+
 def update_data(columns: dict, n_step: int) -> dict:
     """The update's input from sampled replay columns: the 1-step columns, or for n_step > 1
     the n-step return, bootstrap obs, done and per-transition discount γ^m under the 1-step
     names (plus ``discount``)."""
-    if int(n_step) <= 1:
-        return {c: columns[c] for c in UPDATE_COLUMNS}
-    return {c: columns[src] for c, src in NSTEP_UPDATE_COLUMNS.items()}
+    return {c: columns[src] for c, src in update_sources(n_step).items()}
 
 
 class Learner:

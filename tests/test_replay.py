@@ -314,3 +314,58 @@ def test_gather_keeps_numpys_index_rules_outside_the_stored_range():
     assert buf.gather(np.array([-1]))["x"].tolist() == [3.0]
     with pytest.raises(IndexError):
         buf.gather(np.array([4]))
+
+
+def test_a_record_holds_every_column_aligned_and_apart():
+    # Prepare: columns of every item size, listed narrowest first
+    schema = {"flag": ((), np.bool_), "small": ((3,), np.int8), "x": ((), np.float32),
+              "obs": ((5,), np.float32), "id": ((), np.int64), "two": ((2,), np.float64)}
+    # Act
+    dt = replay.record_dtype(schema)
+    # Assert: the schema's order, each field aligned, no two fields sharing a byte
+    assert list(dt.names) == list(schema)
+    taken = np.zeros(dt.itemsize, bool)
+    for name, (shape, dtype) in schema.items():
+        field, offset = dt.fields[name][:2]
+        assert field == np.dtype((dtype, shape)) and offset % np.dtype(dtype).alignment == 0
+        assert not taken[offset:offset + field.itemsize].any()
+        taken[offset:offset + field.itemsize] = True
+    assert dt.itemsize % 8 == 0 and dt.itemsize - taken.sum() < 8  # no padding but the tail's
+
+
+def test_a_gather_names_its_columns_and_draws_the_same_slots_either_way():
+    # Prepare
+    def filled():
+        buf = replay.make_replay("per", 64, SCHEMA, alpha=0.6, beta=0.4)
+        buf.add(rows(50))
+        buf.update_priorities(np.arange(50), np.linspace(0.1, 3.0, 50))
+        return buf
+    whole, part = filled(), filled()
+    # Act
+    a = whole.sample(4, np.random.default_rng(3), k=3)
+    b = part.sample(4, np.random.default_rng(3), k=3, columns=["obs", "x"])
+    # Assert: the same draw, only the named columns, each its own contiguous array
+    assert np.array_equal(a.indices, b.indices) and np.array_equal(a.weights, b.weights)
+    assert sorted(b.data) == ["obs", "x"]
+    for c in b.data:
+        assert np.array_equal(a.data[c], b.data[c]) and b.data[c].flags.c_contiguous
+        assert b.data[c].shape == (3, 4, *SCHEMA[c][0]) and b.data[c].base is None
+    assert np.array_equal(a.data["obs"][..., 0], a.indices.astype(np.float32))  # slot i holds x = i
+    with pytest.raises(KeyError, match="unknown columns"):
+        part.sample(4, np.random.default_rng(3), columns=["nope"])
+    with pytest.raises(KeyError, match="unknown columns"):
+        part.gather(np.array([1]), columns=["obs", "nope"])
+
+
+def test_rows_are_the_stored_slots_in_order_and_writing_them_changes_nothing():
+    # Prepare: a ring that wrapped (slots 0-1 rewritten)
+    buf = replay.make_replay("uniform", 6, SCHEMA)
+    buf.add(rows(6))
+    buf.add(rows(2, start=100))
+    # Act
+    got = buf.rows()
+    got["x"][:] = -1.0
+    # Assert
+    assert buf.rows()["x"].tolist() == [100.0, 101.0, 2.0, 3.0, 4.0, 5.0]
+    assert buf.rows()["obs"][:, 1].tolist() == [-100.0, -101.0, -2.0, -3.0, -4.0, -5.0]
+    assert np.isnan(buf.rows()["ep_closest"]).all()  # the episode columns' default until written

@@ -7,11 +7,14 @@ the returned buffer indices [K, b] are what UCR (paper eq. 5) counts.
 
 Storage is a FIFO ring of typed numpy columns declared by a schema
 ``{name: (shape, dtype)}``, e.g. ``{"obs": ((obs_dim,), np.float32), "action": ((), np.int64)}``.
-Buffer indices are ring slots, ``0 .. capacity-1``.
+Buffer indices are ring slots, ``0 .. capacity-1``. The columns are fields of one record per slot
+(`record_dtype`), so a draw of random slots reads each transition's few adjacent cache lines, not
+one line per column; what `gather` returns is one contiguous array per column.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -19,7 +22,7 @@ import numpy as np
 from fedhub.rl.sumtree import SumTree
 
 __all__ = ["EPISODE_DEFAULTS", "REPLAY_KINDS", "INSERT_PRIORITIES", "Schema", "PrioritizedReplay", "UniformReplay", "Sample",
-           "SumTree", "make_replay", "beta_at", "transition_schema"]
+           "SumTree", "make_replay", "beta_at", "record_dtype", "transition_schema"]
 
 Schema = dict[str, tuple[tuple[int, ...], Any]]
 
@@ -65,6 +68,20 @@ def transition_schema(
     return schema
 
 
+def record_dtype(schema: Schema) -> np.dtype:
+    """One slot's record: every column a field, each at an offset aligned to its item size (the
+    widest first, so there is no padding between them), the record padded to 8 bytes. Field views
+    of an array of these records are aligned strided columns."""
+    items = [(name, np.dtype(dtype), tuple(int(x) for x in shape)) for name, (shape, dtype) in schema.items()]
+    offsets, at = {}, 0
+    for name, dtype, shape in sorted(items, key=lambda it: -it[1].alignment):
+        at = -(-at // dtype.alignment) * dtype.alignment
+        offsets[name] = at
+        at += dtype.itemsize * int(np.prod(shape, dtype=np.int64))
+    return np.dtype({"names": [it[0] for it in items], "formats": [(it[1], it[2]) for it in items],
+                     "offsets": [offsets[it[0]] for it in items], "itemsize": max(8, -(-at // 8) * 8)})
+
+
 class _Replay:
     """FIFO ring of typed columns; the sampling distribution is left to subclasses."""
 
@@ -79,10 +96,8 @@ class _Replay:
         self.schema: Schema = {
             name: (tuple(int(s) for s in shape), np.dtype(dtype)) for name, (shape, dtype) in schema.items()
         }
-        self._cols = {
-            name: np.zeros((self.capacity, *shape), dtype=dtype)
-            for name, (shape, dtype) in self.schema.items()
-        }
+        self._records = np.zeros(self.capacity, dtype=record_dtype(self.schema))
+        self._cols = {name: self._records[name] for name in self.schema}  # views of the records
         for name, fill in EPISODE_DEFAULTS.items():
             if name in self._cols:
                 self._cols[name][:] = fill
@@ -159,24 +174,45 @@ class _Replay:
         return int(rows.size)
 
     # ---- reading -------------------------------------------------------------------------------
-    def gather(self, indices: np.ndarray) -> dict[str, np.ndarray]:
-        """The columns at the given slots, shaped ``[*indices.shape, ...]``."""
+    def gather(self, indices: np.ndarray, columns: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """The columns (all, or the named ones) at the given slots, shaped ``[*indices.shape, ...]``."""
         indices = np.asarray(indices, dtype=np.int64)
+        names = self._names(columns)
         if indices.size and (indices.min() < 0 or indices.max() >= self.capacity):
             # numpy's own rules: a negative slot counts from the end, past the end raises.
-            return {name: np.take(col, indices, axis=0) for name, col in self._cols.items()}
-        return self._gather_in_range(indices)
+            return self._columns(np.take(self._records, indices, axis=0), names)
+        return self._gather_in_range(indices, names)
 
-    def _gather_in_range(self, indices: np.ndarray) -> dict[str, np.ndarray]:
-        # np.take along axis 0 is about twice as fast as fancy indexing for [n, d] columns, and
-        # mode="clip" (a no-op on slots known to be in range) 2-3x faster again than the default
-        # "raise", which buffers the whole output to undo a partial write on a bad index.
-        return {name: np.take(col, indices, axis=0, mode="clip") for name, col in self._cols.items()}
+    def rows(self) -> dict[str, np.ndarray]:
+        """Every stored row (slots ``0 .. len-1``), one new contiguous array per column."""
+        return self._columns(self._records[: self._size], list(self.schema))
 
-    def sample(self, b: int, rng: np.random.Generator, k: int = 1) -> Sample:
-        """Draw k independent minibatches of size b (one per learner) in one call."""
+    def _gather_in_range(self, indices: np.ndarray, names: list[str]) -> dict[str, np.ndarray]:
+        # One take of whole records (mode="clip", a no-op on slots known to be in range, is 2-3x
+        # faster than the default "raise", which buffers the output to undo a partial write),
+        # then a copy per column out of the gathered block, which is in cache by then.
+        return self._columns(np.take(self._records, indices, axis=0, mode="clip"), names)
+
+    @staticmethod
+    def _columns(records: np.ndarray, names: list[str]) -> dict[str, np.ndarray]:
+        return {name: np.ascontiguousarray(records[name]) for name in names}
+
+    def _names(self, columns: Sequence[str] | None) -> list[str]:
+        if columns is None:
+            return list(self.schema)
+        names = list(columns)
+        unknown = sorted(set(names) - set(self.schema))
+        if unknown:
+            raise KeyError(f"replay: unknown columns {unknown}; schema has {sorted(self.schema)}")
+        return names
+
+    def sample(self, b: int, rng: np.random.Generator, k: int = 1,
+               columns: Sequence[str] | None = None) -> Sample:
+        """Draw k independent minibatches of size b (one per learner) in one call; the data holds
+        every column, or only the named ones (the draw is the same either way)."""
+        names = self._names(columns)
         indices, weights = self.sample_indices(b, rng, k)
-        return Sample(indices, self._gather_in_range(indices), weights)
+        return Sample(indices, self._gather_in_range(indices, names), weights)
 
     def sample_indices(self, b: int, rng: np.random.Generator, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """`sample` without the data: (indices int64 [k, b], IS weights float32 [k, b])."""
@@ -202,7 +238,7 @@ class _Replay:
     # ---- checkpoints (numpy arrays only: savez(..., allow_pickle=False) round-trips it) --------
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to restore the buffer, as a flat dict of numpy arrays."""
-        d = {f"col/{name}": col[: self._size].copy() for name, col in self._cols.items()}
+        d = {f"col/{name}": col for name, col in self.rows().items()}
         d.update(
             kind=np.array(self.kind),
             capacity=np.array(self.capacity, dtype=np.int64),
