@@ -45,6 +45,39 @@ def buffers_of(bufs) -> list[np.ndarray]:
     return [b if isinstance(b, np.ndarray) else np.frombuffer(b, np.uint8) for b in bufs]
 
 
+def pack(bufs) -> list:
+    """Codec buffers as Ray task arguments: each run of buffers that together stay under Ray's
+    inline limit as one list (inlined in the task), each bigger buffer alone (through the object
+    store, read zero-copy). Ray's cost per argument is about that of one empty call's side, so a
+    message of twenty small arrays goes as one argument, not twenty."""
+    out: list = []
+    run: list[np.ndarray] = []
+    size = 0
+    for a in buffers_of(bufs):
+        if a.nbytes >= _SHARE_MIN_BYTES:
+            out.append(a)
+            continue
+        if size + a.nbytes >= _SHARE_MIN_BYTES:
+            out.append(run)
+            run, size = [], 0
+        run.append(a)
+        size += a.nbytes
+    if run:
+        out.append(run)
+    return out
+
+
+def unpack(args) -> list:
+    """`pack`'s arguments (and a broadcast's one shared list) back into the codec's buffers."""
+    bufs: list = []
+    for a in args:
+        if isinstance(a, list):
+            bufs.extend(a)
+        else:
+            bufs.append(a)
+    return bufs
+
+
 def unavailable_errors(ray) -> tuple:
     """Ray's "restarting, ask again" error (ActorUnavailableError, newer Rays only)."""
     e = getattr(ray.exceptions, "ActorUnavailableError", None)
@@ -82,23 +115,22 @@ class _Host:
             client_mod.set_client(RayClient(spec["namespace"]))
         client_mod.current_client().actor_name = self.name  # one actor per Ray worker process
         cls = resolve_class(spec["cls"])
-        a, kw = codec.decode(header, list(buffers))
+        a, kw = codec.decode(header, unpack(buffers))
         self.obj = cls(*a, **kw)
         if self.restarts and spec.get("on_restart"):
             getattr(self.obj, spec["on_restart"])(self.restarts)
 
     def call(self, method: str, header: bytes, *buffers):
         """Run `method` with the codec-encoded arguments; ("ok", header, buffers) or
-        ("error", type, message, traceback). The buffers come one per argument, or as one list
+        ("error", type, message, traceback). The buffers come as `pack` sent them, or as one list
         (a broadcast's buffers, put in the object store once for all receivers)."""
-        if len(buffers) == 1 and isinstance(buffers[0], list):
-            buffers = buffers[0]
+        buffers = unpack(buffers)
         fn = getattr(self.obj, method, None) if not method.startswith("_") else None
         if fn is None or not callable(fn):
             return ("error", "AttributeError", f"{type(self.obj).__qualname__} has no public "
                     f"method {method!r}", "")
         try:
-            a, kw = codec.decode(header, list(buffers))
+            a, kw = codec.decode(header, buffers)
             value = fn(*a, **kw)
             out, bufs = codec.encode(value)
         except Exception as exc:
@@ -230,7 +262,7 @@ class RayClient(pending.PendingCalls):
         arrays = buffers_of(bufs)
         shared = self._shared
         if shared is None or sum(a.nbytes for a in arrays) < _SHARE_MIN_BYTES:
-            return arrays
+            return pack(arrays)
         key = tuple((a.__array_interface__["data"][0], a.nbytes) for a in arrays)
         hit = shared.get(key)
         if hit is None:

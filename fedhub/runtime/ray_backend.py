@@ -9,10 +9,12 @@ serves them is the process-wide client (`client.set_client`), in the driver and 
 What travels how (no array is pickled into a message):
 - a call's arguments and a reply are encoded by fedhub's codec into a msgpack header (bytes)
   plus one flat uint8 numpy buffer per array. The buffers go as *top-level* arguments of the
-  Ray task (and a reply as a list of them), so Ray's own numpy path carries them: buffers over
-  Ray's inline limit (100 KiB) go through the shared-memory object store and are read zero-copy
-  (read-only) on the other side; smaller ones are inlined in the task spec. Ray pickles only
-  the small envelope (method name, header bytes, array metadata), never array bytes.
+  Ray task (and a reply as a list of them), so Ray's own numpy path carries them: a buffer over
+  Ray's inline limit (100 KiB) alone, through the shared-memory object store, read zero-copy
+  (read-only) on the other side; smaller ones packed into lists that each stay under the limit,
+  inlined in the task spec (`ray_actor.pack`: Ray's cost per argument is about that of an empty
+  call's side, and a call's twenty small arrays went as twenty). Ray pickles only the small
+  envelope (method name, header bytes, array metadata), never array bytes.
 - the header keeps the message typed exactly as in process mode (same codec, same checks).
 
 Restarts: a `Restart(intensity=N, period=T)` maps to Ray's `max_restarts=-1` (Ray restarts the
@@ -52,10 +54,10 @@ from fedhub.runtime.ray_actor import (  # noqa: F401 - INSTALL_HINT, RayMissing:
     EventSink,
     RayClient,
     RayMissing,
-    buffers_of,
     emit_from_actor,
     first_line,
     host_class,
+    pack,
     require_ray,
     unavailable_errors,
 )
@@ -197,7 +199,7 @@ class RaySystem(System):
             opts["scheduling_strategy"] = "SPREAD"
         elif scheduling not in (None, "pack"):
             raise ValueError(f"scheduling must be 'pack', 'spread' or None, got {scheduling!r}")
-        actor = host_class().options(**opts).remote(spec, rec.args[0], *buffers_of(rec.args[1:]))
+        actor = host_class().options(**opts).remote(spec, rec.args[0], *pack(rec.args[1:]))
         return rec, actor, opts, actor._fedhub_info.remote()
 
     def _await_start(self, rec, actor, opts, probe, deadline: float | None = None) -> ActorHandle:
