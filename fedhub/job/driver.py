@@ -91,9 +91,13 @@ class RoundReport:
 
 def init_system(run_dir: Path, cfg: config_mod.Config):
     """`rt.init` with the config's runtime options. The forkserver preloads torch, so actor
-    start-up and restarts cost milliseconds instead of a second of importing torch."""
+    start-up and restarts cost milliseconds instead of a second of importing torch. This
+    process's allocator is set as its actors' are (`fedhub.runtime.allocator`): in local mode
+    they run here."""
     from fedhub import runtime as rt
+    from fedhub.runtime import allocator
 
+    allocator.tune()
     r = cfg.runtime
     options = {}
     if r.mode == "process":

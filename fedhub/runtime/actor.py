@@ -23,8 +23,8 @@ import msgpack
 import zmq
 from zmq.utils import z85
 
+from fedhub.runtime import allocator, codec, protocol
 from fedhub.runtime import client as client_mod
-from fedhub.runtime import codec, protocol
 from fedhub.runtime.errors import CodecError, ProtocolError, root_type_of
 from fedhub.runtime.handle import resolve_class
 
@@ -354,6 +354,7 @@ def child_main(spec_bytes: bytes) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
     _redirect_output(spec.get("log"))
     _limit_threads(spec["threads"])
+    allocator.tune()
     ctx = zmq.Context()
     stop_hb = threading.Event()
     stop_r, stop_w = os.pipe()

@@ -14,8 +14,8 @@ import traceback
 
 import numpy as np
 
+from fedhub.runtime import allocator, codec, pending
 from fedhub.runtime import client as client_mod
-from fedhub.runtime import codec, pending
 from fedhub.runtime.errors import ActorDiedError, ActorGaveUp, GetTimeout, RemoteError, root_type_of
 from fedhub.runtime.handle import resolve_class
 
@@ -103,6 +103,7 @@ class _Host:
 
         ctx = ray.get_runtime_context()
         os.umask(0o077)  # what an actor writes is the run's alone (as in process mode)
+        allocator.tune()
         self.name = spec["name"]
         self.restarts = _count_start(spec, ctx.was_current_actor_reconstructed)
         threads = int(spec.get("threads", 1))

@@ -77,6 +77,11 @@ class Counter:
     def sum_array(self, a) -> float:
         return float(np.asarray(a).sum())
 
+    def allocator_state(self) -> str:
+        from fedhub.runtime import allocator
+
+        return allocator.tune()
+
     def import_torch(self) -> bool:
         import torch
 
