@@ -9,6 +9,7 @@ otherwise)."""
 import errno
 import gc
 import subprocess
+import threading
 from pathlib import Path
 
 import pytest
@@ -122,6 +123,36 @@ def test_resume_on_a_read_only_disk_says_where_then_resumes(small_disk, capsys):
     assert cli.main(["up", "--resume", str(run_dir), "--no-tui"]) == 0
     assert rundir.read_summary(run_dir)["rounds"] == cfg.run.rounds
     assert verify.verify(run_dir).ok
+
+
+def test_the_supervisor_failing_ends_a_wait_that_holds_the_callers_lock(tmp_path):
+    # Prepare: this thread holds the client's lock (as rt.get does while it polls, re-taking it
+    # between slices faster than a waiting thread gets it), a call pending
+    s = rt.init(tmp_path / "run", mode="process")
+    try:
+        h = s.spawn(Counter, name="c0")
+        c = s.client
+        error = rt.SupervisorError("injected: the supervisor thread failed")
+        with c.lock:
+            pending = h.sleep.remote(30)
+            failing = threading.Thread(target=c.fail_all, args=(error,), daemon=True)
+            failing.start()
+            marked = threading.Event()
+            for _ in range(200):  # the other thread marks the failure before it takes the lock
+                if c.failed is not None:
+                    marked.set()
+                    break
+                failing.join(0.05)
+            # Execute: the next poll slice of the waiting caller
+            c.poll(50)
+            # Assert: the pending call ended with the failure, the lock never given up
+            assert marked.is_set() and pending.done()
+        with pytest.raises(rt.SupervisorError, match="injected"):
+            rt.get(pending, timeout=5)
+        failing.join(10)
+        assert not failing.is_alive()
+    finally:
+        s.close()
 
 
 def test_a_supervisor_thread_that_raises_ends_the_job_with_a_clear_error(tmp_path):

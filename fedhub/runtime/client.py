@@ -176,6 +176,9 @@ class Client(pending.PendingCalls):
     # -- receiving ----------------------------------------------------------------------
     def poll(self, timeout_ms: int) -> None:
         """Wait up to `timeout_ms` for replies/events and dispatch them (caller holds the lock)."""
+        if self.failed is not None:
+            self.fail_pending()
+            return
         ready = _zmq_poll(self.poller.sockets, timeout_ms)  # (Poller.poll minus its wrapper)
         got_events = False
         for sock, _ in ready:
@@ -266,6 +269,8 @@ class Client(pending.PendingCalls):
         """Block until `name` is known to serve again (after a death); ActorDiedError if it gave up."""
         while True:
             with self.lock:
+                if self.failed is not None:  # nothing watches the actors: none comes back
+                    raise self.failed
                 if self.sub is not None:
                     self._drain_events()
                 if name in self.gave_up:

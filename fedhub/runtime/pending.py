@@ -19,12 +19,21 @@ class PendingCalls:
 
     def fail_all(self, error: BaseException) -> None:
         """Every pending call and every later one fails with `error` (what watched the actors
-        failed)."""
+        failed). Called from another thread than the caller's: `failed` is set first, so a
+        caller that holds the lock while it polls (`rt.get` re-takes it between 50 ms slices,
+        and a waiting thread may not get it in for seconds) fails its calls at its next slice
+        (`fail_pending`, from `poll`) instead of waiting for this thread."""
+        self.failed = error
         with self.lock:
-            self.failed = error
-            for f in self.pending.values():
-                f.set_error(error)
-            self.pending.clear()
+            self.fail_pending()
+
+    def fail_pending(self) -> None:
+        """Once `failed` is set, every pending call fails with it (caller holds the lock)."""
+        if self.failed is None:
+            return
+        for f in self.pending.values():
+            f.set_error(self.failed)
+        self.pending.clear()
 
     def _close_pending(self) -> None:
         """Closed: every pending call fails as stopped (under the lock)."""

@@ -306,6 +306,9 @@ class RayClient(pending.PendingCalls):
         """Wait up to `timeout_ms` for replies and resolve their futures (caller holds the lock)."""
         import ray
 
+        if self.failed is not None:
+            self.fail_pending()
+            return
         if not self.pending:
             time.sleep(timeout_ms / 1000)
             return
