@@ -319,7 +319,8 @@ def test_gather_keeps_numpys_index_rules_outside_the_stored_range():
 def test_a_record_holds_every_column_aligned_and_apart():
     # Prepare: columns of every item size, listed narrowest first
     schema = {"flag": ((), np.bool_), "small": ((3,), np.int8), "x": ((), np.float32),
-              "obs": ((5,), np.float32), "id": ((), np.int64), "two": ((2,), np.float64)}
+              "obs": ((5,), np.float32), "id": ((), np.int64), "two": ((2,), np.float64),
+              "wide": ((), np.longdouble)}
     # Act
     dt = replay.record_dtype(schema)
     # Assert: the schema's order, each field aligned, no two fields sharing a byte
@@ -330,7 +331,10 @@ def test_a_record_holds_every_column_aligned_and_apart():
         assert field == np.dtype((dtype, shape)) and offset % np.dtype(dtype).alignment == 0
         assert not taken[offset:offset + field.itemsize].any()
         taken[offset:offset + field.itemsize] = True
-    assert dt.itemsize % 8 == 0 and dt.itemsize - taken.sum() < 8  # no padding but the tail's
+    align = max(8, *(np.dtype(d).alignment for _, d in schema.values()))
+    assert dt.itemsize % align == 0 and dt.itemsize - taken.sum() < align  # padding: the tail's
+    records = np.zeros(3, dt)
+    assert all(records[name].flags.aligned for name in schema)
 
 
 def test_a_gather_names_its_columns_and_draws_the_same_slots_either_way():

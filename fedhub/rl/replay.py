@@ -69,17 +69,18 @@ def transition_schema(
 
 
 def record_dtype(schema: Schema) -> np.dtype:
-    """One slot's record: every column a field, each at an offset aligned to its item size (the
-    widest first, so there is no padding between them), the record padded to 8 bytes. Field views
-    of an array of these records are aligned strided columns."""
+    """One slot's record: every column a field at an offset aligned for its dtype (the most
+    aligned first, so there is no padding between them), the record's size a multiple of 8 and
+    of every alignment. Field views of an array of these records are aligned strided columns."""
     items = [(name, np.dtype(dtype), tuple(int(x) for x in shape)) for name, (shape, dtype) in schema.items()]
     offsets, at = {}, 0
     for name, dtype, shape in sorted(items, key=lambda it: -it[1].alignment):
         at = -(-at // dtype.alignment) * dtype.alignment
         offsets[name] = at
         at += dtype.itemsize * int(np.prod(shape, dtype=np.int64))
+    align = max(8, *(it[1].alignment for it in items))
     return np.dtype({"names": [it[0] for it in items], "formats": [(it[1], it[2]) for it in items],
-                     "offsets": [offsets[it[0]] for it in items], "itemsize": max(8, -(-at // 8) * 8)})
+                     "offsets": [offsets[it[0]] for it in items], "itemsize": max(align, -(-at // align) * align)})
 
 
 class _Replay:
