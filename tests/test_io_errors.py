@@ -171,6 +171,7 @@ def test_a_supervisor_thread_that_raises_ends_the_job_with_a_clear_error(tmp_pat
             rt.get(pending, timeout=20)
         with pytest.raises(rt.SupervisorError, match="injected fault"):
             rt.get(h.add.remote(1), timeout=20)
+        s._thread.join(10)  # (the calls fail as soon as the failure is marked, just before it ends)
         assert not s._thread.is_alive() and "injected fault" in s.failure
     finally:
         s.close()
