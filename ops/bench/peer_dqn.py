@@ -231,6 +231,11 @@ def main() -> int:
                 runs.setdefault(name, []).extend(rs)
         print(json.dumps(figures(runs, last["steps"], last["episodes"])))
         return 0
+    from fedhub.runtime import allocator
+
+    # One allocator for both sides: a fedhub run sets this process's (fedhub.runtime.allocator)
+    # at its first start, which would leave SB3's first seed alone on glibc's defaults.
+    alloc = allocator.tune()
     runs = {k: [] for k in contenders}
     for seed in seeds:  # seed-major: load on the shared machine hits every contender alike
         for name, fn in contenders.items():
@@ -238,7 +243,7 @@ def main() -> int:
             runs[name].append(r)
             print(f"{name:14s} seed {seed}: return {r['return']:7.1f}  train {r['time_s']:6.1f} s",
                   flush=True)
-    print(json.dumps(figures(runs, steps, args.episodes)))
+    print(json.dumps({**figures(runs, steps, args.episodes), "allocator": alloc}))
     return 0
 
 
