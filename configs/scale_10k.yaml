@@ -46,3 +46,5 @@ runtime:
   mode: process
   torch_threads: 1
   call_timeout_s: 3600        # a cluster head waits behind up to 156 clusters queued on the 2-Learner pool
+  allocator: system           # memory-bound: with `reuse` every process holds its peak (at 1,024 UAVs
+                              # 2.38 MB PSS a UAV against 1.97, docs/benchmarks.md "The allocator")

@@ -60,11 +60,28 @@ def test_an_allocator_the_user_configured_is_left_alone():
 
 
 @glibc
-def test_an_actor_process_is_tuned(tmp_path):
+@pytest.mark.parametrize(("mode", "expected"), [("reuse", "tuned"),
+                                                ("system", "runtime.allocator=system")])
+def test_an_actor_process_takes_the_runs_allocator_mode(tmp_path, mode, expected):
     # Prepare
-    with rt.init(tmp_path / "run", mode="process", heartbeat_interval=0.5) as system:
+    with rt.init(tmp_path / "run", mode="process", heartbeat_interval=0.5,
+                 allocator=mode) as system:
         h = system.spawn(Counter, name="c0")
         # Act
         state = rt.get(h.allocator_state.remote(), timeout=60)
-    # Assert (the forkserver it came from never tunes: the child did)
-    assert state == "tuned"
+    # Assert (the forkserver it came from never tunes: the child did, or left it)
+    assert state == expected
+
+
+@glibc
+def test_the_system_mode_leaves_the_defaults_and_a_bad_mode_is_refused():
+    # Act
+    out = subprocess.run([sys.executable, "-c", PROBE.replace("allocator.tune()",
+                                                              "allocator.tune('system')")],
+                         capture_output=True, text=True, timeout=120, check=True)
+    system = json.loads(out.stdout.strip().splitlines()[-1])
+    # Assert
+    assert system["state"] == "runtime.allocator=system" and system["faults"] > 25_000
+    from fedhub.runtime import allocator
+    with pytest.raises(ValueError, match="allocator mode"):
+        allocator.tune("fast")

@@ -292,11 +292,9 @@ class RuntimeConfig(Section):
     """How the actors run."""
 
     mode: Literal["process", "local", "ray"] = "process"
-    """process: one OS process per actor; local: all in this process; ray: Ray actors (pip
-    install 'fedhub[ray]')"""
+    """process: one OS process per actor; local: all in this process; ray: Ray actors (fedhub[ray])"""
     ray_address: str | None = None
-    """ray mode: the cluster to join ('auto' or host:port); none: start a local Ray instance and
-    stop it at the end"""
+    """ray: the cluster to join ('auto' or host:port); null: a local Ray instance for the run"""
     heartbeat_interval_s: Num = Field(0.5, gt=0.0, le=60.0)
     """actor heartbeat interval, s"""
     liveness: int = Field(6, ge=1, le=1000)
@@ -307,6 +305,8 @@ class RuntimeConfig(Section):
     """the sliding window of restart_intensity, s"""
     torch_threads: int = Field(1, ge=1, le=64)
     """torch intra-op threads per actor (1 avoids oversubscribing cores)"""
+    allocator: Literal["reuse", "system"] = "reuse"
+    """glibc malloc: reuse keeps freed blocks <= 32 MiB (faster, holds peak memory); system: defaults"""
     start_method: Literal["forkserver", "spawn"] = "forkserver"
     """how actor processes start (forkserver preloads torch)"""
     call_timeout_s: Num = Field(120.0, gt=0.0)

@@ -90,15 +90,13 @@ class RoundReport:
 
 
 def init_system(run_dir: Path, cfg: config_mod.Config):
-    """`rt.init` with the config's runtime options. The forkserver preloads torch, so actor
-    start-up and restarts cost milliseconds instead of a second of importing torch. This
-    process's allocator is set as its actors' are (`fedhub.runtime.allocator`): in local mode
-    they run here."""
+    """`rt.init` with the config's runtime options (the forkserver preloads torch: restarts cost
+    milliseconds), this process's allocator set as its actors' are (local mode: they run here)."""
     from fedhub import runtime as rt
     from fedhub.runtime import allocator
 
-    allocator.tune()
     r = cfg.runtime
+    allocator.tune(r.allocator)
     options = {}
     if r.mode == "process":
         options = dict(transport=r.transport, host=r.host, curve_keys=r.curve_keys)
@@ -106,7 +104,8 @@ def init_system(run_dir: Path, cfg: config_mod.Config):
         options = dict(ray_address=r.ray_address)
     return rt.init(str(run_dir), mode=r.mode, heartbeat_interval=r.heartbeat_interval_s,
                    heartbeat_liveness=r.liveness, start_method=r.start_method,
-                   preload=preload_modules(), threads_per_actor=r.torch_threads, **options)
+                   preload=preload_modules(), threads_per_actor=r.torch_threads,
+                   allocator=r.allocator, **options)
 
 
 def resume_point(cfg: config_mod.Config, run_dir: str | os.PathLike) -> dict:

@@ -64,13 +64,14 @@ def init(run_dir, mode: str = "process", **options) -> System:
     heartbeat_liveness (beats an actor may miss, without CPU progress, before it is declared
     stopped or hung), grace_period (s), start_timeout (s), max_message_bytes, preload (modules
     the forkserver imports once, e.g. ("torch",), so restarts are fast), start_method
-    ("forkserver"|"spawn"), threads_per_actor, capture_output (child stdout/stderr to
+    ("forkserver"|"spawn"), threads_per_actor, allocator ("reuse"|"system": the actor
+    processes' `fedhub.runtime.allocator` mode), capture_output (child stdout/stderr to
     run_dir/logs/<name>.log), handle_signals.
     `mode="local"`: actors run in this process, same API (options ignored).
     `mode="ray"`: every actor a named Ray actor (ray_backend.py; needs `pip install
     'fedhub[ray]'`). Options: ray_address (None: start a local Ray instance, stopped at close;
     "auto" or "host:port": join a cluster), num_cpus, heartbeat_interval, start_timeout,
-    threads_per_actor; the process-mode options are ignored.
+    threads_per_actor, allocator; the process-mode options are ignored.
     """
     if mode == "process":
         from fedhub.runtime.process import ProcessSystem

@@ -354,7 +354,7 @@ def child_main(spec_bytes: bytes) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
     _redirect_output(spec.get("log"))
     _limit_threads(spec["threads"])
-    allocator.tune()
+    allocator.tune(spec.get("allocator", "reuse"))
     ctx = zmq.Context()
     stop_hb = threading.Event()
     stop_r, stop_w = os.pipe()

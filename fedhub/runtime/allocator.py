@@ -8,13 +8,14 @@ a paper_kb trial at K = 64, b = 256 took 1.97 million page faults and 21 % of it
 the kernel. Raising both thresholds keeps such blocks in the heap for reuse (the same trial:
 34 thousand faults, 0.8x the CPU time, the same results bit for bit; docs/benchmarks.md, "The
 allocator"). The cost is that a process keeps up to `TRIM_THRESHOLD` of freed memory instead
-of returning it, which its own peak bounds.
+of returning it, which its own peak bounds: ~20 % more resident memory in total across many
+processes (1,024 UAVs in 49 processes), hence `runtime.allocator: system` for memory-bound runs.
 
-`tune()` is called where fedhub's work starts in a process: an actor process, a Ray actor's
-host, and `job.driver.init_system` (the driver, with a local-mode run's actors, and every sweep
-trial). It does nothing off glibc, when the process's allocator was already
-configured (any of glibc's `MALLOC_*_` variables or `GLIBC_TUNABLES` set), or with
-`FEDHUB_MALLOC=system`.
+`tune(runtime.allocator)` is called where fedhub's work starts in a process: an actor process
+and a Ray actor's host (the mode travels in the actor's spec), and `job.driver.init_system`
+(the driver, with a local-mode run's actors, and every sweep trial). It does nothing with
+`runtime.allocator: system`, off glibc, when the process's allocator was already configured
+(any of glibc's `MALLOC_*_` variables or `GLIBC_TUNABLES` set), or with `FEDHUB_MALLOC=system`.
 """
 
 from __future__ import annotations
@@ -35,11 +36,23 @@ _USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TO
 _state: str | None = None  # "tuned", or why not
 
 
-def tune() -> str:
-    """Set the thresholds once per process; returns "tuned" or the reason it did not."""
+MODES = ("reuse", "system")
+
+
+def tune(mode: str = "reuse") -> str:
+    """Decide once per process (the first call's mode holds for the process's life): with
+    "reuse" set the thresholds, with "system" (`runtime.allocator`) change nothing. Returns
+    "tuned" or the reason it did not."""
     global _state
+    if mode not in MODES:
+        raise ValueError(f"allocator mode must be one of {MODES}, got {mode!r}")
     if _state is None:
-        _state = _apply()
+        _state = "runtime.allocator=system" if mode == "system" else _apply()
+    return _state
+
+
+def state() -> str | None:
+    """What `tune` decided in this process (None: not called yet)."""
     return _state
 
 

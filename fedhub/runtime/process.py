@@ -108,7 +108,7 @@ class ProcessSystem(Supervision, System):
                  heartbeat_liveness: int = 6, grace_period: float = 3.0,
                  start_timeout: float = 60.0, max_message_bytes: int = 1 << 30,
                  preload: tuple[str, ...] | list[str] = (), start_method: str = "forkserver",
-                 threads_per_actor: int = 1, capture_output: bool = True,
+                 threads_per_actor: int = 1, allocator: str = "reuse", capture_output: bool = True,
                  handle_signals: bool = True, auth: bool = True):
         global _open_process_system
         if _open_process_system is not None and not _open_process_system.closed:
@@ -132,6 +132,7 @@ class ProcessSystem(Supervision, System):
         self.start_timeout = float(start_timeout)
         self.max_message_bytes = int(max_message_bytes)
         self.threads_per_actor = int(threads_per_actor)
+        self.allocator = str(allocator)  # `fedhub.runtime.allocator` mode of every actor process
         self.log_dir = None
         if capture_output:
             self.log_dir = self.run_dir / "logs"
@@ -240,6 +241,7 @@ class ProcessSystem(Supervision, System):
             "events": self.events_address, "supervisor_pid": os.getpid(),
             "heartbeat_interval": self.heartbeat_interval,
             "max_message_bytes": self.max_message_bytes, "threads": self.threads_per_actor,
+            "allocator": self.allocator,
             "log": log, "curve": self._curve_server, "client_curve": self._curve_client,
             "on_restart": rec.restart.on_restart, "restarts": rec.restarts,
             "token": self.token,

@@ -103,7 +103,7 @@ class _Host:
 
         ctx = ray.get_runtime_context()
         os.umask(0o077)  # what an actor writes is the run's alone (as in process mode)
-        allocator.tune()
+        allocator.tune(spec.get("allocator", "reuse"))
         self.name = spec["name"]
         self.restarts = _count_start(spec, ctx.was_current_actor_reconstructed)
         threads = int(spec.get("threads", 1))

@@ -109,7 +109,7 @@ class RaySystem(System):
 
     def __init__(self, run_dir, *, ray_address: str | None = None, num_cpus: int | None = None,
                  heartbeat_interval: float = 0.5, heartbeat_liveness: int = 6,
-                 start_timeout: float = 120.0, threads_per_actor: int = 1,
+                 start_timeout: float = 120.0, threads_per_actor: int = 1, allocator: str = "reuse",
                  namespace: str | None = None, **_process_options):
         ray = require_ray()
         super().__init__(run_dir)
@@ -120,6 +120,7 @@ class RaySystem(System):
         self.start_timeout = float(start_timeout)
         self.failure: str | None = None
         self.threads_per_actor = int(threads_per_actor)
+        self.allocator = str(allocator)
         self.owns_ray = not ray.is_initialized()
         self._ray_tmp: str | None = None
         if self.owns_ray:
@@ -190,7 +191,8 @@ class RaySystem(System):
             raise TypeError(f"spawn() got unexpected arguments {sorted(unknown)}")
         rec = self._new_record(cls, name, args, kwargs, restart, labels, self._address_ahead)
         spec = {"name": name, "cls": rec.cls, "namespace": self.namespace,
-                "threads": self.threads_per_actor, "on_restart": rec.restart.on_restart}
+                "threads": self.threads_per_actor, "allocator": self.allocator,
+                "on_restart": rec.restart.on_restart}
         opts = dict(name=name, namespace=self.namespace, num_cpus=0, max_task_retries=0,
                     max_restarts=-1 if rec.restart.intensity > 0 else 0)
         if resources:

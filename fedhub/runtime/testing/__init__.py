@@ -80,7 +80,7 @@ class Counter:
     def allocator_state(self) -> str:
         from fedhub.runtime import allocator
 
-        return allocator.tune()
+        return allocator.state()
 
     def import_torch(self) -> bool:
         import torch
