@@ -6,8 +6,8 @@ back to the kernel once it exceeds a trim threshold. A learner's update allocate
 several MB every step, so the kernel maps, zero-fills and unmaps the same pages over and over:
 a paper_kb trial at K = 64, b = 256 took 1.97 million page faults and 21 % of its CPU time in
 the kernel. Raising both thresholds keeps such blocks in the heap for reuse (the same trial:
-34 thousand faults, 0.8x the CPU time, the same results bit for bit; docs/benchmarks.md, "The
-allocator"). The cost is that a process keeps up to `TRIM_THRESHOLD` of freed memory instead
+under 100 thousand faults, 0.77-0.83x the time, the same results bit for bit;
+docs/benchmarks.md, "The allocator"). The cost is that a process keeps up to `TRIM_THRESHOLD` of freed memory instead
 of returning it, which its own peak bounds: ~20 % more resident memory in total across many
 processes (1,024 UAVs in 49 processes), hence `runtime.allocator: system` for memory-bound runs.
 
@@ -33,10 +33,9 @@ _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbe
 _USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_",
                   "MALLOC_MMAP_MAX_", "GLIBC_TUNABLES")
 
+MODES = ("reuse", "system")  # `runtime.allocator`
+
 _state: str | None = None  # "tuned", or why not
-
-
-MODES = ("reuse", "system")
 
 
 def tune(mode: str = "reuse") -> str:
