@@ -85,3 +85,10 @@ def test_the_system_mode_leaves_the_defaults_and_a_bad_mode_is_refused():
     from fedhub.runtime import allocator
     with pytest.raises(ValueError, match="allocator mode"):
         allocator.tune("fast")
+
+
+def test_a_system_refuses_an_unknown_mode_before_it_starts(tmp_path):
+    # Act / Assert
+    with pytest.raises(ValueError, match="allocator mode must be one of"):
+        rt.init(tmp_path / "run", mode="process", allocator="fast")
+    assert not (tmp_path / "run").exists()  # nothing was set up

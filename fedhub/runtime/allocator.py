@@ -43,11 +43,17 @@ def tune(mode: str = "reuse") -> str:
     "reuse" set the thresholds, with "system" (`runtime.allocator`) change nothing. Returns
     "tuned" or the reason it did not."""
     global _state
-    if mode not in MODES:
-        raise ValueError(f"allocator mode must be one of {MODES}, got {mode!r}")
+    checked(mode)
     if _state is None:
         _state = "runtime.allocator=system" if mode == "system" else _apply()
     return _state
+
+
+def checked(mode: str) -> str:
+    """`mode` if it is one of `MODES` (a system checks it before any actor starts), else ValueError."""
+    if mode not in MODES:
+        raise ValueError(f"allocator mode must be one of {MODES}, got {mode!r}")
+    return mode
 
 
 def state() -> str | None:

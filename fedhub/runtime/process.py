@@ -31,6 +31,7 @@ from pathlib import Path
 import msgpack
 import zmq
 
+from fedhub.runtime import allocator as allocator_mod
 from fedhub.runtime import client as client_mod
 from fedhub.runtime import protocol
 from fedhub.runtime.actor import child_main
@@ -118,6 +119,7 @@ class ProcessSystem(Supervision, System):
             raise ValueError(f"transport must be 'ipc' or 'tcp', got {transport!r}")
         if curve_keys is not None and transport != "tcp":
             raise ValueError("curve_keys needs transport='tcp' (ipc is protected by the 0700 dir)")
+        allocator_mod.checked(allocator)
         super().__init__(run_dir)
         # The run's secret: made here, handed to the actors only inside their start spec (the
         # multiprocessing pipe to the child, never argv, environ or a file); every call and
@@ -132,7 +134,7 @@ class ProcessSystem(Supervision, System):
         self.start_timeout = float(start_timeout)
         self.max_message_bytes = int(max_message_bytes)
         self.threads_per_actor = int(threads_per_actor)
-        self.allocator = str(allocator)  # `fedhub.runtime.allocator` mode of every actor process
+        self.allocator = allocator  # every actor process's `fedhub.runtime.allocator` mode
         self.log_dir = None
         if capture_output:
             self.log_dir = self.run_dir / "logs"

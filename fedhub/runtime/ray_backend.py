@@ -42,6 +42,7 @@ import threading
 import time
 import traceback
 
+from fedhub.runtime import allocator as allocator_mod
 from fedhub.runtime import client as client_mod
 from fedhub.runtime.errors import (
     SpawnError,
@@ -112,6 +113,7 @@ class RaySystem(System):
                  start_timeout: float = 120.0, threads_per_actor: int = 1, allocator: str = "reuse",
                  namespace: str | None = None, **_process_options):
         ray = require_ray()
+        allocator_mod.checked(allocator)
         super().__init__(run_dir)
         self.ray = ray
         self.namespace = namespace or f"fedhub-{os.getpid()}-{secrets.token_hex(3)}"
@@ -120,7 +122,7 @@ class RaySystem(System):
         self.start_timeout = float(start_timeout)
         self.failure: str | None = None
         self.threads_per_actor = int(threads_per_actor)
-        self.allocator = str(allocator)
+        self.allocator = allocator  # every actor host's `fedhub.runtime.allocator` mode
         self.owns_ray = not ray.is_initialized()
         self._ray_tmp: str | None = None
         if self.owns_ray:

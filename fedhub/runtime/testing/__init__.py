@@ -77,7 +77,7 @@ class Counter:
     def sum_array(self, a) -> float:
         return float(np.asarray(a).sum())
 
-    def allocator_state(self) -> str:
+    def allocator_state(self) -> str | None:
         from fedhub.runtime import allocator
 
         return allocator.state()
