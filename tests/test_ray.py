@@ -58,6 +58,12 @@ def test_ray_mode_runtime_api(system, tmp_path):
     assert rt.get(c.sum_array.remote(big), timeout=30) == float(big.sum())
     back = rt.get(c.echo.remote({"x": big, "s": "y"}), timeout=30)
     assert back["s"] == "y" and np.array_equal(back["x"], big) and back["x"].dtype == np.int64
+    # small arrays before and after big ones, same-sized ones among them: each arrives as sent
+    mixed = [np.full(8, 1.0), np.arange(60_000, dtype=np.int32), np.arange(20_000) * 2.0,
+             big, np.full(8, 2.0), -big, np.arange(3, dtype=np.int8)]
+    back = rt.get(c.echo.remote(mixed), timeout=30)
+    assert len(back) == len(mixed) and all(
+        np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(back, mixed, strict=True))
     c.note.tell("told")
     assert rt.get(c.get_log.remote(), timeout=30) == [2, 3, "told"]
     with pytest.raises(rt.RemoteError, match="boom"):
@@ -158,3 +164,25 @@ def test_ray_broadcast_puts_shared_arrays_once(system):
     # Negative control: separate calls do not share (each call's arguments are its own)
     rt.get([h.sum_array.remote(big) for h in hs], timeout=60)
     assert system.client.puts - before == 1
+
+
+def test_a_calls_buffers_are_packed_under_rays_inline_limit_and_come_back_in_order():
+    # Prepare: small, big, exactly-at-the-limit and empty buffers, mixed
+    from fedhub.runtime import ray_actor
+
+    limit = ray_actor._SHARE_MIN_BYTES
+    sizes = [10, 40_000, 70_000, limit, 0, 5, limit - 1, 1, 300_000, 60_000, 60_000]
+    bufs = [np.full(n, i, np.uint8) for i, n in enumerate(sizes)]
+    # Act
+    args = ray_actor.pack(bufs)
+    back = ray_actor.unpack(args)
+    # Assert: the same buffers in the same order; each list stays under the limit; a buffer at
+    # or over it travels alone
+    assert len(back) == len(bufs) and all(a is b for a, b in zip(back, bufs, strict=True))
+    for a in args:
+        if isinstance(a, list):
+            assert a and sum(x.nbytes for x in a) < limit
+        else:
+            assert a.nbytes >= limit
+    assert len(args) < len(bufs)  # packed: fewer arguments than buffers
+    assert ray_actor.pack([]) == [] and ray_actor.unpack(()) == []

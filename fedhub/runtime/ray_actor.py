@@ -54,12 +54,13 @@ def pack(bufs) -> list:
     run: list[np.ndarray] = []
     size = 0
     for a in buffers_of(bufs):
-        if a.nbytes >= _SHARE_MIN_BYTES:
-            out.append(a)
-            continue
-        if size + a.nbytes >= _SHARE_MIN_BYTES:
+        big = a.nbytes >= _SHARE_MIN_BYTES
+        if run and (big or size + a.nbytes >= _SHARE_MIN_BYTES):  # in order: the run goes first
             out.append(run)
             run, size = [], 0
+        if big:
+            out.append(a)
+            continue
         run.append(a)
         size += a.nbytes
     if run:
