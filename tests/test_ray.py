@@ -170,7 +170,7 @@ def test_a_calls_buffers_are_packed_under_rays_inline_limit_and_come_back_in_ord
     # Prepare: small, big, exactly-at-the-limit and empty buffers, mixed
     from fedhub.runtime import ray_actor
 
-    limit = ray_actor._SHARE_MIN_BYTES
+    limit = ray_actor.INLINE_LIMIT_BYTES
     sizes = [10, 40_000, 70_000, limit, 0, 5, limit - 1, 1, 300_000, 60_000, 60_000]
     bufs = [np.full(n, i, np.uint8) for i, n in enumerate(sizes)]
     # Act

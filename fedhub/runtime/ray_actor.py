@@ -22,9 +22,10 @@ from fedhub.runtime.handle import resolve_class
 INSTALL_HINT = ("runtime.mode 'ray' needs Ray, which is not installed: "
                 "pip install 'fedhub[ray]'  (or: pip install 'ray>=2.9')")
 _KV_NS = "fedhub"  # Ray internal KV namespace of the restart counters
-# A broadcast shares its buffers through one object-store put from this size on (Ray inlines
-# smaller arguments in the task itself, 100 KiB by default).
-_SHARE_MIN_BYTES = 100 * 1024
+#: Ray's inline limit (100 KiB by default): an argument below it travels in the task itself,
+#: so `pack` groups smaller buffers under it; a broadcast shares its buffers through one
+#: object-store put from this size on.
+INLINE_LIMIT_BYTES = 100 * 1024
 
 
 class RayMissing(ImportError):
@@ -54,8 +55,8 @@ def pack(bufs) -> list:
     run: list[np.ndarray] = []
     size = 0
     for a in buffers_of(bufs):
-        big = a.nbytes >= _SHARE_MIN_BYTES
-        if run and (big or size + a.nbytes >= _SHARE_MIN_BYTES):  # in order: the run goes first
+        big = a.nbytes >= INLINE_LIMIT_BYTES
+        if run and (big or size + a.nbytes >= INLINE_LIMIT_BYTES):  # in order: the run goes first
             out.append(run)
             run, size = [], 0
         if big:
@@ -263,7 +264,7 @@ class RayClient(pending.PendingCalls):
         buffers (keyed by their memory: the cache holds them, so no address is reused)."""
         arrays = buffers_of(bufs)
         shared = self._shared
-        if shared is None or sum(a.nbytes for a in arrays) < _SHARE_MIN_BYTES:
+        if shared is None or sum(a.nbytes for a in arrays) < INLINE_LIMIT_BYTES:
             return pack(arrays)
         key = tuple((a.__array_interface__["data"][0], a.nbytes) for a in arrays)
         hit = shared.get(key)
