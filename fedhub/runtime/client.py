@@ -176,8 +176,7 @@ class Client(pending.PendingCalls):
     # -- receiving ----------------------------------------------------------------------
     def poll(self, timeout_ms: int) -> None:
         """Wait up to `timeout_ms` for replies/events and dispatch them (caller holds the lock)."""
-        if self.failed is not None:
-            self.fail_pending()
+        if self.fail_pending():
             return
         ready = _zmq_poll(self.poller.sockets, timeout_ms)  # (Poller.poll minus its wrapper)
         got_events = False

@@ -27,13 +27,15 @@ class PendingCalls:
         with self.lock:
             self.fail_pending()
 
-    def fail_pending(self) -> None:
-        """Once `failed` is set, every pending call fails with it (caller holds the lock)."""
+    def fail_pending(self) -> bool:
+        """Once `failed` is set, every pending call fails with it (caller holds the lock);
+        whether it was set."""
         if self.failed is None:
-            return
+            return False
         for f in self.pending.values():
             f.set_error(self.failed)
         self.pending.clear()
+        return True
 
     def _close_pending(self) -> None:
         """Closed: every pending call fails as stopped (under the lock)."""

@@ -80,6 +80,15 @@ def unpack(args) -> list:
     return bufs
 
 
+def wait_any(ray, refs: list, timeout_s: float) -> list:
+    """The refs that are ready: wait up to `timeout_s` for the first, then take every other
+    one that is in already (`ray.wait` for all would sleep out the whole timeout)."""
+    ready, _ = ray.wait(refs, num_returns=1, timeout=timeout_s)
+    if ready:
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
+    return ready
+
+
 def unavailable_errors(ray) -> tuple:
     """Ray's "restarting, ask again" error (ActorUnavailableError, newer Rays only)."""
     e = getattr(ray.exceptions, "ActorUnavailableError", None)
@@ -308,16 +317,13 @@ class RayClient(pending.PendingCalls):
         """Wait up to `timeout_ms` for replies and resolve their futures (caller holds the lock)."""
         import ray
 
-        if self.failed is not None:
-            self.fail_pending()
+        if self.fail_pending():
             return
         if not self.pending:
             time.sleep(timeout_ms / 1000)
             return
         refs = list(self.pending)
-        ready, _ = ray.wait(refs, num_returns=1, timeout=timeout_ms / 1000)
-        if ready:  # take every reply that is in already, not just the first
-            ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
+        ready = wait_any(ray, refs, timeout_ms / 1000)
         for ref in ready:
             fut = self.pending.pop(ref)
             try:

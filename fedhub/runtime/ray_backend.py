@@ -61,6 +61,7 @@ from fedhub.runtime.ray_actor import (  # noqa: F401 - INSTALL_HINT, RayMissing:
     pack,
     require_ray,
     unavailable_errors,
+    wait_any,
 )
 from fedhub.runtime.supervisor import proc_state
 from fedhub.runtime.system import Restart, System
@@ -305,10 +306,8 @@ class RaySystem(System):
                                                                rec.state == "restarting")
                         sent[name] = now
             # Awake at the first answer (a death, an event), then take every answer there is.
-            ready, _ = ray.wait(list(probes), num_returns=1,
-                                timeout=_RESTART_PROBE_S if restarting else self.heartbeat_interval)
-            if ready:
-                ready, _ = ray.wait(list(probes), num_returns=len(probes), timeout=0)
+            ready = wait_any(ray, list(probes),
+                             _RESTART_PROBE_S if restarting else self.heartbeat_interval)
             changed = False
             for ref in ready:
                 probe = probes.pop(ref)
