@@ -91,6 +91,25 @@ def test_inf_is_rejected_too():
         fedavg([_params(0.0, 0.0), bad], names=["cluster 0", "cluster 1"])
 
 
+@pytest.mark.parametrize("stacked", [False, True])
+def test_non_finite_values_are_found_whatever_their_weight_or_size(stacked):
+    # The values are judged by the averages they give: a NaN under a zero weight, an inf
+    # beside a -inf (whose sum is NaN), and the largest finite float32 values (no overflow in
+    # float64) must all come out as before: the first two rejected, the third averaged.
+    big = np.finfo(np.float32).max
+    cases = [({"a": [1.0, np.nan], "b": [2.0, 3.0]}, [1.0, 0.0], "learner 1 .*'a'"),
+             ({"a": [np.inf, -np.inf], "b": [0.0, 0.0]}, None, "learner 0 .*'a'"),
+             ({"a": [1.0, 1.0], "b": [2.0, np.inf]}, [0.5, 0.5], "learner 1 .*'b'")]
+    for values, weights, match in cases:
+        ups = [{k: np.array([v[i]], np.float32) for k, v in values.items()} for i in range(2)]
+        arg = {k: np.stack([u[k] for u in ups]) for k in ups[0]} if stacked else ups
+        with pytest.raises(FedAvgError, match=match):
+            fedavg(arg, weights=weights)
+    ups = [{"a": np.array([big, -big], np.float32)}, {"a": np.array([big, -big], np.float32)}]
+    arg = {"a": np.stack([u["a"] for u in ups])} if stacked else ups
+    np.testing.assert_array_equal(fedavg(arg)["a"], [big, -big])
+
+
 def test_mismatched_keys_are_rejected():
     # Prepare
     odd = _params(1.0, 1.0)

@@ -125,6 +125,25 @@ def test_decode_rejects_garbage_and_missing_frames():
         codec.decode(bad, [b"12345678"])
 
 
+def test_the_dtype_memo_stays_bounded_and_never_admits_a_refused_dtype():
+    # A sender chooses the dtype strings: hundreds of distinct valid ones all decode, the memo
+    # stops growing at its bound, and a refused dtype is refused every time it comes.
+    for width in range(1, 400):
+        rec = msgpack.packb(msgpack.ExtType(codec.EXT_NDARRAY, msgpack.packb([0, f"<U{width}", [1]])))
+        out = codec.decode(rec, [np.array(["x"], f"<U{width}").view(np.uint8).tobytes()])
+        assert out.dtype == np.dtype(f"<U{width}") and out[0] == "x"
+    assert len(codec._DTYPES) <= codec._DTYPES_MAX
+    for name in ("O", "|O", "V8", "<f4"):
+        rec = msgpack.packb(msgpack.ExtType(codec.EXT_NDARRAY, msgpack.packb([0, name, [1]])))
+        if name == "<f4":
+            assert codec.decode(rec, [b"\x00" * 4]).dtype == np.float32
+            continue
+        for _ in range(2):
+            with pytest.raises(CodecError, match="refusing"):
+                codec.decode(rec, [b"\x00" * 8])
+        assert name not in codec._DTYPES
+
+
 def test_arrays_from_misaligned_frames_decode_aligned():
     # Prepare: a frame whose payload starts at an odd address, as ZeroMQ frames may.
     a = np.arange(12, dtype=np.float32).reshape(3, 4)

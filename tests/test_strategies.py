@@ -162,6 +162,17 @@ def test_check_rejects_non_finite_and_outlying_norms():
     assert rej[0]["threshold"] == pytest.approx(11.0)
 
 
+def test_check_tells_an_overflowing_norm_from_a_non_finite_value():
+    # |δ|² of 1e30 overflows float32: a finite update with an infinite norm is an outlier
+    # ("norm"), not a non-finite one; the NaN and the inf are "non_finite".
+    ups = listed((1.0, 0.0), (0.0, 1.0), (1.0, 1.0), (1e30, 0.0), (np.inf, 0.0), (0.0, np.nan))
+    acc, rej = UpdateCheck().check(REF, ups, list("abcdef"))
+    assert acc == [0, 1, 2]
+    assert [(r["name"], r["reason"]) for r in rej] == [("d", "norm"), ("e", "non_finite"),
+                                                        ("f", "non_finite")]
+    assert rej[0]["norm"] == np.inf
+
+
 def test_check_floor_and_minimum_count():
     # Everyone nearly still: median 0, but norms under the floor are never rejected.
     acc, rej = UpdateCheck(norm_floor=1e-3).check(REF, listed((0, 0), (0, 0), (0, 5e-4)), list("abc"))

@@ -103,12 +103,23 @@ def _average_stacked(updates: Mapping[str, np.ndarray], w: np.ndarray, labels: l
     out: Params = {}
     for key, arr in updates.items():
         arr = np.asarray(arr)
-        finite = np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
-        if not finite.all():
-            i = int(np.flatnonzero(~finite)[0])
-            raise FedAvgError(f"update of {labels[i]} has non-finite values in {key!r}; rejected")
-        out[key] = np.tensordot(w, arr.astype(np.float64, copy=False), axes=1).astype(np.float32)
+        avg = np.tensordot(w, arr.astype(np.float64, copy=False), axes=1)
+        if not np.isfinite(avg).all():
+            _reject_non_finite(key, arr, labels)
+        out[key] = avg.astype(np.float32)
     return out
+
+
+def _reject_non_finite(key: str, stacked: np.ndarray, labels: list[str]) -> None:
+    """Raise for the first update whose `key` holds a non-finite value.
+
+    The averages are tested instead of every value: with finite weights >= 0 that sum to 1 and
+    float32 values (|x| <= 3.4e38), every partial sum of the float64 average is bounded by the
+    largest |x|, so an average is finite exactly when all the values averaged into it are (a
+    NaN or inf, even times a weight of 0, makes it NaN or inf)."""
+    rows = np.asarray(stacked).reshape(len(labels), -1)
+    i = int(np.flatnonzero(~np.isfinite(rows).all(axis=1))[0])
+    raise FedAvgError(f"update of {labels[i]} has non-finite values in {key!r}; rejected")
 
 
 def _average_list(
@@ -119,7 +130,7 @@ def _average_list(
     if not ref_keys:
         raise FedAvgError(f"update of {labels[0]} has no parameters")
     shapes = {key: np.shape(ref[key]) for key in ref}
-    # Validate everything before averaging: a bad update must not leave partial work behind.
+    # Names and shapes are validated before averaging; values by the averages they give.
     for i, upd in enumerate(updates):
         keys = set(upd)
         if keys != ref_keys:
@@ -135,14 +146,12 @@ def _average_list(
                     f"update of {labels[i]}: {key!r} has shape {arr.shape}, "
                     f"expected {shapes[key]} (as in {labels[0]})"
                 )
-            if not np.isfinite(arr).all():
-                raise FedAvgError(
-                    f"update of {labels[i]} has non-finite values in {key!r}; rejected"
-                )
     out: Params = {}
     for key in ref:
         acc = np.zeros(shapes[key], dtype=np.float64)
         for wi, upd in zip(w, updates, strict=True):
             acc += wi * np.asarray(upd[key], dtype=np.float64)
+        if not np.isfinite(acc).all():  # see _reject_non_finite: the sum tells
+            _reject_non_finite(key, np.stack([np.asarray(u[key]) for u in updates]), labels)
         out[key] = acc.astype(np.float32)
     return out

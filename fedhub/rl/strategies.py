@@ -392,9 +392,14 @@ class UpdateCheck:
         for k, ref in reference.items():  # per parameter, in float32: one pass, no big copies
             arr = updates[k] if isinstance(updates, Mapping) else np.stack([u[k] for u in updates])
             d = (np.asarray(arr, np.float32) - np.asarray(ref, np.float32)).reshape(n, -1)
-            finite &= np.isfinite(d).all(axis=1)
             with np.errstate(invalid="ignore", over="ignore"):
-                sq += np.einsum("ij,ij->i", d, d).astype(np.float64)
+                part = np.einsum("ij,ij->i", d, d)
+            # A sum of squares is finite unless a value is not, or a square overflowed: only
+            # such rows are tested value by value (the finite ones need no second pass).
+            odd = np.flatnonzero(~np.isfinite(part))
+            if odd.size:
+                finite[odd] &= np.isfinite(d[odd]).all(axis=1)
+            sq += part.astype(np.float64)
         rejected = [{"index": int(i), "name": names[i], "reason": "non_finite", "norm": None,
                      "threshold": None} for i in np.flatnonzero(~finite)]
         norms = np.where(finite, np.sqrt(np.where(finite, sq, 0.0)), np.nan)

@@ -45,7 +45,10 @@ def register_handle(cls: type, from_wire) -> None:
     _handle_type, _handle_from_wire = cls, from_wire
 
 
-def _array_record(arr: np.ndarray, buffers: list, tag: str | None = None) -> bytes:
+def _array_record(arr: np.ndarray, buffers: list, tag: str | None = None,
+                  pack=None) -> bytes:
+    """The ext record of `arr` (its frame index, dtype, shape); its memory goes to `buffers`.
+    `pack`: the calling encoder's record Packer (a fresh `packb` otherwise)."""
     if arr.dtype.kind in "OV":
         raise CodecError(
             f"cannot encode a numpy array of dtype {arr.dtype}: object and structured dtypes "
@@ -56,9 +59,8 @@ def _array_record(arr: np.ndarray, buffers: list, tag: str | None = None) -> byt
     # A flat uint8 view works for every dtype, incl. datetime64 and 0-d arrays.
     flat = arr.reshape(-1).view(np.uint8)
     buffers.append(flat)
-    return msgpack.packb(
-        (len(buffers) - 1, tag or arr.dtype.str, list(arr.shape)), use_bin_type=True
-    )
+    rec = (len(buffers) - 1, tag or arr.dtype.str, list(arr.shape))
+    return pack(rec) if pack is not None else msgpack.packb(rec, use_bin_type=True)
 
 
 def _tensor_record(t, buffers: list) -> bytes:
@@ -83,11 +85,15 @@ class _Encoder:
     def __init__(self):
         self.buffers: list = []
         self.packer = msgpack.Packer(default=self.default, use_bin_type=True, autoreset=True)
+        # The arrays' records, packed apart (inside `default`, while `packer` is busy): one
+        # Packer for all of them instead of a `packb` (and its Packer) per array.
+        self.pack_record = msgpack.Packer(use_bin_type=True, autoreset=True).pack
 
     def default(self, obj):
         buffers = self.buffers
         if isinstance(obj, np.ndarray):
-            return msgpack.ExtType(EXT_NDARRAY, _array_record(obj, buffers))
+            return msgpack.ExtType(EXT_NDARRAY, _array_record(obj, buffers, None,
+                                                              self.pack_record))
         if isinstance(obj, np.generic):
             if obj.dtype.kind in "OV":
                 raise CodecError(f"cannot encode numpy scalar of dtype {obj.dtype}")
@@ -145,10 +151,38 @@ def _buffer(frames: Sequence, index) -> memoryview:
     return f.buffer if hasattr(f, "buffer") else memoryview(f)
 
 
-def _shape(shape) -> tuple[int, ...]:
-    if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+def _shape(shape) -> tuple[tuple[int, ...], int]:
+    """The record's shape, checked, and its element count."""
+    if not isinstance(shape, list):
         raise CodecError(f"bad array shape {shape!r}")
-    return tuple(shape)
+    n = 1
+    for s in shape:
+        if not isinstance(s, int) or s < 0:
+            raise CodecError(f"bad array shape {shape!r}")
+        n *= s
+    return tuple(shape), n
+
+
+# The numpy dtypes of received records, by their string (`np.dtype(str)` costs about what the
+# rest of a record's decoding does). Only accepted dtypes enter; bounded, as senders choose
+# the strings.
+_DTYPES: dict[str, np.dtype] = {}
+_DTYPES_MAX = 256
+
+
+def _numpy_dtype(name) -> np.dtype:
+    dt = _DTYPES.get(name) if isinstance(name, str) else None
+    if dt is not None:
+        return dt
+    try:
+        dt = np.dtype(name)
+    except TypeError:
+        raise CodecError(f"unknown numpy dtype {name!r}") from None
+    if dt.kind in "OV":
+        raise CodecError(f"refusing numpy dtype {name!r}")
+    if isinstance(name, str) and len(_DTYPES) < _DTYPES_MAX:
+        _DTYPES[name] = dt
+    return dt
 
 
 def _ext_hook(frames: Sequence):
@@ -167,18 +201,10 @@ def _ext_hook(frames: Sequence):
         if code not in (EXT_NDARRAY, EXT_TENSOR) or not isinstance(rec, list) or len(rec) != 3:
             raise CodecError(f"unknown ext record type {code}")
         index, dtype, shape = rec
-        shape = _shape(shape)
+        shape, n = _shape(shape)
         buf = _buffer(frames, index)
-        n = 1
-        for s in shape:
-            n *= s
         if code == EXT_NDARRAY:
-            try:
-                dt = np.dtype(dtype)
-            except TypeError:
-                raise CodecError(f"unknown numpy dtype {dtype!r}") from None
-            if dt.kind in "OV":
-                raise CodecError(f"refusing numpy dtype {dtype!r}")
+            dt = _numpy_dtype(dtype)
             if len(buf) != n * dt.itemsize:
                 raise CodecError(
                     f"frame {index} has {len(buf)} bytes, array {dtype}{list(shape)} needs "
