@@ -132,7 +132,7 @@ def test_the_dtype_memo_stays_bounded_and_never_admits_a_refused_dtype():
         rec = msgpack.packb(msgpack.ExtType(codec.EXT_NDARRAY, msgpack.packb([0, f"<U{width}", [1]])))
         out = codec.decode(rec, [np.array(["x"], f"<U{width}").view(np.uint8).tobytes()])
         assert out.dtype == np.dtype(f"<U{width}") and out[0] == "x"
-    assert len(codec._DTYPES) <= codec._DTYPES_MAX
+    assert len(codec.DTYPE_MEMO) <= codec.DTYPE_MEMO_MAX
     for name in ("O", "|O", "V8", "<f4"):
         rec = msgpack.packb(msgpack.ExtType(codec.EXT_NDARRAY, msgpack.packb([0, name, [1]])))
         if name == "<f4":
@@ -141,7 +141,7 @@ def test_the_dtype_memo_stays_bounded_and_never_admits_a_refused_dtype():
         for _ in range(2):
             with pytest.raises(CodecError, match="refusing"):
                 codec.decode(rec, [b"\x00" * 8])
-        assert name not in codec._DTYPES
+        assert name not in codec.DTYPE_MEMO
 
 
 def test_arrays_from_misaligned_frames_decode_aligned():

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -394,11 +394,8 @@ class UpdateCheck:
             d = (np.asarray(arr, np.float32) - np.asarray(ref, np.float32)).reshape(n, -1)
             with np.errstate(invalid="ignore", over="ignore"):
                 part = np.einsum("ij,ij->i", d, d)
-            # A sum of squares is finite unless a value is not, or a square overflowed: only
-            # such rows are tested value by value (the finite ones need no second pass).
-            odd = np.flatnonzero(~np.isfinite(part))
-            if odd.size:
-                finite[odd] &= np.isfinite(d[odd]).all(axis=1)
+            odd = np.flatnonzero(~np.isfinite(part))  # NaN/inf in it, or a square overflowed
+            finite[odd] &= np.isfinite(d[odd]).all(axis=1)
             sq += part.astype(np.float64)
         rejected = [{"index": int(i), "name": names[i], "reason": "non_finite", "norm": None,
                      "threshold": None} for i in np.flatnonzero(~finite)]
@@ -406,10 +403,9 @@ class UpdateCheck:
         ok = np.flatnonzero(finite)
         if len(ok) >= self.min_updates:
             threshold = max(self.norm_factor * float(np.median(norms[ok])), self.norm_floor)
-            for i in ok:
-                if norms[i] > threshold:
-                    rejected.append({"index": int(i), "name": names[i], "reason": "norm",
-                                     "norm": float(norms[i]), "threshold": threshold})
+            rejected += [{"index": int(i), "name": names[i], "reason": "norm",
+                          "norm": float(norms[i]), "threshold": threshold}
+                         for i in ok if norms[i] > threshold]
         bad = {r["index"] for r in rejected}
         return [i for i in range(n) if i not in bad], sorted(rejected, key=lambda r: r["index"])
 
@@ -477,8 +473,7 @@ class Byzantine:
     index: int = 0
 
     def to_dict(self) -> dict:
-        return {"mode": self.mode, "factor": self.factor, "level": self.level,
-                "cluster": self.cluster, "index": self.index}
+        return asdict(self)
 
     @classmethod
     def from_dict(cls, d: Mapping) -> Byzantine:

@@ -166,12 +166,12 @@ def _shape(shape) -> tuple[tuple[int, ...], int]:
 # The numpy dtypes of received records, by their string (`np.dtype(str)` costs about what the
 # rest of a record's decoding does). Only accepted dtypes enter; bounded, as senders choose
 # the strings.
-_DTYPES: dict[str, np.dtype] = {}
-_DTYPES_MAX = 256
+DTYPE_MEMO: dict[str, np.dtype] = {}
+DTYPE_MEMO_MAX = 256
 
 
 def _numpy_dtype(name) -> np.dtype:
-    dt = _DTYPES.get(name) if isinstance(name, str) else None
+    dt = DTYPE_MEMO.get(name) if isinstance(name, str) else None
     if dt is not None:
         return dt
     try:
@@ -180,8 +180,8 @@ def _numpy_dtype(name) -> np.dtype:
         raise CodecError(f"unknown numpy dtype {name!r}") from None
     if dt.kind in "OV":
         raise CodecError(f"refusing numpy dtype {name!r}")
-    if isinstance(name, str) and len(_DTYPES) < _DTYPES_MAX:
-        _DTYPES[name] = dt
+    if isinstance(name, str) and len(DTYPE_MEMO) < DTYPE_MEMO_MAX:
+        DTYPE_MEMO[name] = dt
     return dt
 
 

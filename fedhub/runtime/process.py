@@ -38,7 +38,8 @@ from fedhub.runtime.actor import child_main
 from fedhub.runtime.errors import SpawnError
 from fedhub.runtime.handle import ActorHandle
 from fedhub.runtime.keys import load_keys
-from fedhub.runtime.supervisor import Supervision, kill_pid
+from fedhub.runtime.procs import kill_pid
+from fedhub.runtime.supervisor import Supervision
 from fedhub.runtime.system import ActorRecord, Restart, System
 
 _IPC_MAX = 107  # sun_path is 108 bytes, NUL included

@@ -14,7 +14,7 @@ import traceback
 
 import numpy as np
 
-from fedhub.runtime import allocator, codec, pending
+from fedhub.runtime import allocator, codec, pending, procs
 from fedhub.runtime import client as client_mod
 from fedhub.runtime.errors import ActorDiedError, ActorGaveUp, GetTimeout, RemoteError, root_type_of
 from fedhub.runtime.handle import resolve_class
@@ -26,6 +26,19 @@ _KV_NS = "fedhub"  # Ray internal KV namespace of the restart counters
 #: so `pack` groups smaller buffers under it; a broadcast shares its buffers through one
 #: object-store put from this size on.
 INLINE_LIMIT_BYTES = 100 * 1024
+#: How often a caller looks at the processes of its calls in flight (a /proc read each).
+PROC_LOOK_S = 0.02
+#: A death seen in /proc is news to Ray for a few tenths of a second: a probe sent before Ray
+#: knows is held until well after the actor is back (measured: sent 0-0.31 s after a kill,
+#: failed at 1.1-1.7 s; sent from 0.41 s on, answered once it was back, at 0.55 s), and
+#: probing at once every 50 ms slowed the restarts themselves (a 6-round kill=1/s run: 112 s,
+#: 28 s with this wait; docs/benchmarks.md, "Ray mode"). So the first probe waits this long.
+SEEN_DEATH_WAIT_S = 0.5
+# `wait_alive`'s probes: the first two at this interval, then each wait doubled up to the max;
+# the latest few stay outstanding (any may answer first).
+_ALIVE_PROBE_S = 0.05
+_ALIVE_PROBE_MAX_S = 0.2
+_ALIVE_PROBES_KEPT = 8
 
 
 class RayMissing(ImportError):
@@ -114,6 +127,10 @@ class _Host:
 
         ctx = ray.get_runtime_context()
         os.umask(0o077)  # what an actor writes is the run's alone (as in process mode)
+        # Every reply names the process that made it, so a caller on the same node can tell
+        # at once when that process is gone (`RayClient`: Ray itself fails a call in flight to
+        # a killed actor only 1.1-1.7 s later, after the actor already serves again).
+        self.ident = (os.getpid(), ctx.get_node_id())
         allocator.tune(spec.get("allocator", "reuse"))
         self.name = spec["name"]
         self.restarts = _count_start(spec, ctx.was_current_actor_reconstructed)
@@ -148,7 +165,7 @@ class _Host:
         except Exception as exc:
             return ("error", type(exc).__name__, str(exc), traceback.format_exc(),
                     root_type_of(exc))
-        return ("ok", out, buffers_of(bufs))
+        return ("ok", out, buffers_of(bufs), self.ident)
 
     def _fedhub_info(self) -> dict:
         """Liveness probe of the driver's watcher: which process serves now."""
@@ -251,6 +268,13 @@ class RayClient(pending.PendingCalls):
         self.closed = False
         self._shared: dict | None = None  # inside a broadcast: buffers' key -> (ref, buffers)
         self.failed: BaseException | None = None
+        # Deaths seen at once on this node: the process (pid, start time) of each actor's
+        # incarnation last heard from here, and of each call in flight to such a process.
+        self.procs: dict[str, tuple[int, int]] = {}
+        self._sent_to: dict = {}         # ObjectRef -> (pid, start)
+        self._node: str | None = None
+        self._looked = 0.0               # when the processes of calls in flight were looked at
+        self._seen_dead: dict[str, float] = {}  # name -> when its process was seen gone
 
     @contextlib.contextmanager
     def broadcast(self):
@@ -311,7 +335,56 @@ class RayClient(pending.PendingCalls):
                 return None
             fut = client_mod.Future(next(self.ids), handle.name, self)
             self.pending[ref] = fut
+            proc = self.procs.get(handle.name)
+            if proc is not None:
+                if procs.proc_start(proc[0]) == proc[1]:
+                    self._sent_to[ref] = proc
+                else:  # gone already: the call went to its next incarnation, watched by Ray
+                    del self.procs[handle.name]
             return fut
+
+    def _node_id(self) -> str | None:
+        if self._node is None:
+            import ray
+
+            self._node = ray.get_runtime_context().get_node_id()
+        return self._node
+
+    def heard_from(self, name: str, pid, node) -> None:
+        """`name`'s current incarnation runs as process `pid` on `node` (from a reply or a
+        probe): on this node, calls to it are watched by that process's identity."""
+        if not procs.HAVE_PROC or not isinstance(pid, int) or node != self._node_id():
+            return
+        known = self.procs.get(name)
+        if known is not None and known[0] == pid:
+            return
+        start = procs.proc_start(pid)
+        if start is not None:
+            self.procs[name] = (pid, start)
+
+    def _fail_calls_to_dead(self) -> None:
+        """Fail every call in flight to a process of this node that is gone (looked at once
+        per `PROC_LOOK_S`): the caller learns of a death in milliseconds, not when Ray gives
+        the call up, and its retry waits for the restart instead (`wait_alive`)."""
+        now = time.monotonic()
+        if not self._sent_to or now - self._looked < PROC_LOOK_S:
+            return
+        self._looked = now
+        gone: dict = {}
+        for ref, proc in list(self._sent_to.items()):
+            fut = self.pending.get(ref)
+            if fut is None:
+                del self._sent_to[ref]
+                continue
+            dead = gone.get(proc)
+            if dead is None:
+                dead = gone[proc] = procs.proc_start(proc[0]) != proc[1]
+            if dead:
+                del self._sent_to[ref], self.pending[ref]
+                fut.set_error(ActorDiedError(fut.actor, f"died (its process {proc[0]} is gone)"))
+                self._seen_dead[fut.actor] = now
+                if self.procs.get(fut.actor) == proc:
+                    del self.procs[fut.actor]
 
     def poll(self, timeout_ms: int) -> None:
         """Wait up to `timeout_ms` for replies and resolve their futures (caller holds the lock)."""
@@ -326,6 +399,7 @@ class RayClient(pending.PendingCalls):
         ready = wait_any(ray, refs, timeout_ms / 1000)
         for ref in ready:
             fut = self.pending.pop(ref)
+            self._sent_to.pop(ref, None)
             try:
                 out = ray.get(ref)
             except ray.exceptions.RayActorError as exc:
@@ -335,6 +409,8 @@ class RayClient(pending.PendingCalls):
                 fut.set_error(RemoteError(type(exc).__name__, str(exc), "", fut.actor))
                 continue
             if out[0] == "ok":
+                if len(out) > 3:
+                    self.heard_from(fut.actor, *out[3])
                 try:
                     fut.set_value(codec.decode(out[1], out[2]))
                 except Exception as exc:
@@ -342,28 +418,45 @@ class RayClient(pending.PendingCalls):
             else:
                 fut.set_error(RemoteError(out[1], out[2], out[3], fut.actor,
                                           out[4] if len(out) > 4 else ""))
+        self._fail_calls_to_dead()
 
     def wait_alive(self, name: str, deadline: float | None) -> None:
-        """Block until `name` serves again after a death; ActorDiedError if it is gone for good."""
+        """Block until `name` serves again after a death; ActorDiedError if it is gone for good.
+
+        Ray holds a call sent while the actor is down and fails it (ActorUnavailableError)
+        0.5-1.5 s after the actor is back, but answers one sent once it is back at once
+        (measured: docs/benchmarks.md, "Ray mode"). So probes go out every `_ALIVE_PROBE_S`
+        at first (after `SEEN_DEATH_WAIT_S` when this client saw the death in /proc), less
+        often later, and the first answer of any of them ends the wait."""
         import ray
 
-        # Ray holds a call sent while the actor restarts and fails it ~2 s later, but answers
-        # one sent once it is back at once: ask afresh, briefly at first, longer when busy.
-        patience = 0.1
+        probes: list = []
+        seen = self._seen_dead.pop(name, None)  # a death seen in /proc: Ray learns of it later
+        every, due = _ALIVE_PROBE_S, 0.0 if seen is None else seen + SEEN_DEATH_WAIT_S
         while True:
-            left = None if deadline is None else deadline - time.monotonic()
+            now = time.monotonic()
+            left = None if deadline is None else deadline - now
             if left is not None and left <= 0:
                 raise GetTimeout(f"actor {name!r} did not come back in time")
-            wait = patience if left is None else min(patience, left)
-            try:
-                ray.get(self.actor(name)._fedhub_info.remote(), timeout=wait)
+            if now >= due:
+                probes.append(self.actor(name)._fedhub_info.remote())
+                del probes[:-_ALIVE_PROBES_KEPT]
+                due, every = now + every, min(2 * every, _ALIVE_PROBE_MAX_S)
+            wait = max(0.0, due - time.monotonic())
+            wait = wait if left is None else min(wait, left)
+            if not probes:  # none sent yet, or every one so far held and failed
+                time.sleep(wait)
+                continue
+            for ref in wait_any(ray, probes, wait):
+                probes.remove(ref)
+                try:
+                    info = ray.get(ref)
+                except unavailable_errors(ray):
+                    continue  # held while it was down: a later probe tells
+                except ray.exceptions.RayActorError:
+                    raise ActorGaveUp(name) from None
+                self.heard_from(name, info.get("pid"), info.get("node"))
                 return
-            except unavailable_errors(ray):
-                time.sleep(0.05)  # restarting: ask again
-            except ray.exceptions.RayActorError:
-                raise ActorGaveUp(name) from None
-            except ray.exceptions.GetTimeoutError:
-                patience = min(2 * patience, 1.0)  # held (restarting) or busy: ask afresh
 
     def close(self) -> None:
         with self.lock:

@@ -14,11 +14,9 @@ import msgpack
 import zmq
 
 from fedhub.runtime import protocol
+from fedhub.runtime.procs import kill_pid, proc_state
 from fedhub.runtime.errors import SupervisorError
 from fedhub.runtime.system import ActorRecord
-
-_CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-
 
 def describe_exit(code: int | None) -> str:
     if code is None:
@@ -29,25 +27,6 @@ def describe_exit(code: int | None) -> str:
         except ValueError:
             return f"killed by signal {-code}"
     return f"exited with code {code}"
-
-
-def proc_state(pid: int | None) -> tuple[str | None, float | None]:
-    """(state letter, user+system CPU seconds) of a process from /proc; (None, None) if unknown
-    (no /proc: then liveness is heartbeats only)."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            fields = f.read().rsplit(b")", 1)[1].split()
-    except (OSError, IndexError):
-        return None, None
-    return fields[0].decode(), (int(fields[11]) + int(fields[12])) / _CLK_TCK
-
-
-def kill_pid(pid: int | None, sig=signal.SIGKILL) -> None:
-    if pid:
-        try:
-            os.kill(pid, sig)
-        except ProcessLookupError:
-            pass
 
 
 class Supervision:
