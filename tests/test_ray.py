@@ -9,6 +9,7 @@ multi-node test in tests/test_ray_multinode.py.
 
 import json
 import os
+import re
 import shutil
 import signal
 import tempfile
@@ -130,6 +131,72 @@ def test_ray_each_kill_is_one_death_and_one_restart_with_fresh_probes(system):
     rows = {r["name"]: r for r in system.actors()}
     assert rows["c0"]["state"] == "alive" and rows["c0"]["restarts"] == 3
     assert "actor_died" not in seen and "actor_gave_up" not in seen  # nothing after the third
+
+
+def test_a_call_in_flight_to_a_killed_actor_fails_once_its_process_is_gone(system):
+    # Prepare: the driver and a relay actor have heard from c0, so they know its process.
+    c = system.spawn(Counter, name="c0", restart=rt.Restart(intensity=100, period=60))
+    r = system.spawn(Relay, name="r0")
+    assert rt.get(c.ping.remote(), timeout=60) == b"" and rt.get(r.add_via.remote(c, 1), timeout=60) == 1
+    with system.subscribe(["call_started", "actor_restarted"]) as events:
+        # Execute: a call from the driver, killed mid-call by SIGKILL from outside
+        fut = c.block.remote(60)
+        started = events.wait_for("call_started", timeout=60)
+        os.kill(started["pid"], signal.SIGKILL)
+        # Assert: the call fails as a death seen in /proc (Ray fails it only after the actor
+        # is back), and the retry reaches the next incarnation.
+        with pytest.raises(rt.ActorDiedError, match="its process .* is gone"):
+            rt.get(fut, timeout=60)
+        events.wait_for("actor_restarted", timeout=120, name="c0")
+        assert rt.retry(lambda: c.add.remote(5), timeout=60) == 5
+        # Execute: actor -> actor, the same
+        assert rt.get(r.add_via.remote(c, 1), timeout=60) == 6
+        report = r.call_and_report.remote(c, 60)
+        # (the block's own event: the relay's "relay_sent" may arrive after it)
+        os.kill(events.wait_for("call_started", timeout=60)["pid"], signal.SIGKILL)
+        assert re.search("its process .* is gone", rt.get(report, timeout=60))
+        events.wait_for("actor_restarted", timeout=120, name="c0")
+        # Negative control: a caller that has not heard from the process learns of the death
+        # from Ray, as before (the error does not come from /proc)
+        assert rt.retry(lambda: c.add.remote(1), timeout=60) == 1
+        system.client.procs.clear()
+        fut = c.block.remote(60)
+        os.kill(events.wait_for("call_started", timeout=60)["pid"], signal.SIGKILL)
+        with pytest.raises(rt.ActorDiedError) as err:
+            rt.get(fut, timeout=60)
+        assert "is gone" not in str(err.value)
+
+
+def test_a_process_identity_ends_with_the_process_and_is_not_a_reused_pid():
+    from fedhub.runtime import procs
+
+    me = procs.proc_start(os.getpid())
+    assert isinstance(me, int) and procs.proc_start(os.getpid()) == me
+    child = os.fork()
+    if child == 0:
+        os._exit(0)
+    try:
+        deadline = time.monotonic() + 10
+        while procs.proc_state(child)[0] != "Z" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert procs.proc_state(child)[0] == "Z"
+        assert procs.proc_start(child) is None  # a zombie is gone, though its pid still exists
+    finally:
+        os.waitpid(child, 0)
+    assert procs.proc_start(child) is None and procs.proc_start(None) is None
+    # A caller fails a call only when the process it went to is gone: the same pid with another
+    # start time (the pid reused) is another process; the right identity leaves the call be.
+    from fedhub.runtime.client import Future
+    from fedhub.runtime.ray_actor import RayClient
+
+    c = RayClient("ns")
+    calls = {}
+    for key, ident in (("reused", (os.getpid(), me + 1)), ("alive", (os.getpid(), me))):
+        calls[key] = Future(len(calls) + 1, f"a-{key}", c)
+        c.pending[key], c._sent_to[key] = calls[key], ident
+    c._fail_calls_to_dead()
+    assert isinstance(calls["reused"]._error, rt.ActorDiedError) and "reused" not in c.pending
+    assert not calls["alive"].done() and "alive" in c.pending
 
 
 def test_ray_frozen_actor_is_detected_killed_and_restarted(system):

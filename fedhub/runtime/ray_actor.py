@@ -31,8 +31,9 @@ PROC_LOOK_S = 0.02
 #: A death seen in /proc is news to Ray for a few tenths of a second: a probe sent before Ray
 #: knows is held until well after the actor is back (measured: sent 0-0.31 s after a kill,
 #: failed at 1.1-1.7 s; sent from 0.41 s on, answered once it was back, at 0.55 s), and
-#: probing at once every 50 ms slowed the restarts themselves (a 6-round kill=1/s run: 112 s,
-#: 28 s with this wait; docs/benchmarks.md, "Ray mode"). So the first probe waits this long.
+#: probing that early every 50 ms slowed the restarts themselves (the watcher, tried so: a
+#: 6-round kill=1/s run 112 s, 28 s with this wait; docs/benchmarks.md, "Ray mode", ninth
+#: session). So after such a death the first probe waits this long.
 SEEN_DEATH_WAIT_S = 0.5
 # `wait_alive`'s probes: the first two at this interval, then each wait doubled up to the max;
 # the latest few stay outstanding (any may answer first).

@@ -49,12 +49,12 @@ from fedhub.runtime.errors import (
     SupervisorError,
 )
 from fedhub.runtime.handle import ActorHandle
+from fedhub.runtime.procs import proc_state
 from fedhub.runtime.ray_actor import (  # noqa: F401 - INSTALL_HINT, RayMissing: this module's API
     INSTALL_HINT,
     SINK_NAME,
     EventSink,
     RayClient,
-    SEEN_DEATH_WAIT_S,
     RayMissing,
     emit_from_actor,
     first_line,
@@ -64,13 +64,10 @@ from fedhub.runtime.ray_actor import (  # noqa: F401 - INSTALL_HINT, RayMissing:
     unavailable_errors,
     wait_any,
 )
-from fedhub.runtime import procs
-from fedhub.runtime.procs import proc_state
 from fedhub.runtime.system import Restart, System
 
 _CLOSE_WAIT_S = 5.0  # close(): how long a restarting actor may take to report back
 _RESTART_PROBE_S = 0.05  # how often a restarting actor is probed afresh
-_PROC_LOOK_S = 0.05  # how often the local actors' processes are looked at (a /proc read each)
 _open_system: RaySystem | None = None
 
 # ---------------------------------------------------------------------------------------------
@@ -155,10 +152,6 @@ class RaySystem(System):
                                                     num_cpus=0).remote()
         self._actors: dict = {}           # name -> Ray actor handle
         self._nodes: dict[str, str] = {}  # name -> Ray node id
-        # name -> (pid, start time) of the live incarnation of each actor on this node: its
-        # death is seen in /proc within `_PROC_LOOK_S`, not when a probe fails (1.1-1.7 s)
-        self._procs: dict[str, tuple[int, int]] = {}
-        self._probe_after: dict[str, float] = {}  # name -> when its restart is first probed
         self._stop = threading.Event()
         self._node = ray.get_runtime_context().get_node_id()
         self._watcher = threading.Thread(target=self._watch, name="fedhub-ray-watcher",
@@ -235,7 +228,6 @@ class RaySystem(System):
             self.client.actors[name] = actor
             rec.pid, rec.state, rec.last_heartbeat = info["pid"], "alive", time.time()
             self._nodes[name] = info["node"]
-            self._track(name, info)
         self._event("actor_started", name=name, pid=rec.pid, incarnation=0, node=info["node"])
         self._write_table()
         return ActorHandle(rec.name, rec.address, rec.cls)
@@ -271,24 +263,6 @@ class RaySystem(System):
                 pass
             self.client.fail_all(SupervisorError(msg))
 
-    def _track(self, name: str, info: dict) -> None:
-        """Watch the process of `name`'s live incarnation by its identity (caller holds the
-        lock), if it runs on this node."""
-        self._procs.pop(name, None)
-        if procs.HAVE_PROC and info.get("node") == self._node:
-            start = procs.proc_start(info["pid"])
-            if start is not None:
-                self._procs[name] = (info["pid"], start)
-
-    def _gone(self) -> list[str]:
-        """The actors whose live incarnation's process has ended (this node's)."""
-        with self._lock:
-            gone = [n for n, (pid, start) in self._procs.items()
-                    if procs.proc_start(pid) != start]
-            for n in gone:
-                del self._procs[n]
-        return gone
-
     def _watch_loop(self) -> None:
         ray = self.ray
         # ObjectRef -> (record name, restarts of the record when sent, sent while restarting);
@@ -296,18 +270,9 @@ class RaySystem(System):
         probes: dict = {}
         sent: dict[str, float] = {}
         limit = self.heartbeat_interval * self.heartbeat_liveness
-        last_pass = looked = time.monotonic()
+        last_pass = time.monotonic()
         while not self._stop.wait(0.02):
             now = time.monotonic()
-            if now - looked >= _PROC_LOOK_S:
-                looked = now
-                seen = []
-                for n in self._gone():
-                    self._probe_after[n] = now + SEEN_DEATH_WAIT_S
-                    seen.append(self._on_death(n, None, permanent=False,
-                                               reason="its process is gone"))
-                if any(seen):
-                    self._write_table()
             # Names with a probe out that was sent to a live actor (the ones judged for
             # liveness; a probe left over from a restart neither delays nor condemns).
             waiting = {p[0] for p in probes.values() if p is not None and not p[2]}
@@ -333,8 +298,7 @@ class RaySystem(System):
                         due = name not in waiting and \
                             now - sent.get(name, 0.0) >= self.heartbeat_interval
                     elif rec.state == "restarting":
-                        due = now - sent.get(name, 0.0) >= _RESTART_PROBE_S and \
-                            now >= self._probe_after.get(name, 0.0)
+                        due = now - sent.get(name, 0.0) >= _RESTART_PROBE_S
                     else:
                         due = False
                     if due:
@@ -423,30 +387,25 @@ class RaySystem(System):
                 return False
             rec.state, rec.pid = "alive", info["pid"]
             self._nodes[name] = info["node"]
-            self._track(name, info)
         self._event("actor_restarted", name=name, pid=rec.pid, incarnation=rec.incarnation,
                     restarts=rec.restarts, node=info["node"],
                     downtime_s=round(time.monotonic() - (rec.died_at or 0.0), 4))
         return True
 
-    def _on_death(self, name: str, exc: BaseException | None, permanent: bool,
-                  reason: str | None = None) -> bool:
-        """A probe failed or the process is gone (`exc` None, `reason` says how it was seen):
-        the actor died (restart counted, or given up by the N-in-T window), or, while
-        restarting, Ray itself declared it dead for good."""
+    def _on_death(self, name: str, exc: BaseException, permanent: bool) -> bool:
+        """A probe failed: the actor died (restart counted, or given up by the N-in-T window),
+        or, while restarting, Ray itself declared it dead for good."""
         with self._lock:
             rec = self._records[name]
             if self.closed or rec.state not in ("alive", "restarting"):
                 return False
-            if rec.state == "alive":
-                self._procs.pop(name, None)
             if rec.state == "restarting":
                 if not permanent:
                     return False  # still coming back: probed again
                 rec.state, why, reason = "gave_up", f"Ray gave it up ({first_line(exc)})", None
             else:
                 rec.died_at = time.monotonic()
-                reason = rec.kill_reason or reason or first_line(exc)
+                reason = rec.kill_reason or first_line(exc)
                 rec.kill_reason = None
                 why = self._give_up_reason(rec, rec.died_at)
                 rec.state = "restarting" if why is None else "gave_up"

@@ -5,7 +5,6 @@ and the rule that this thread never dies silently (an exception ends the job).""
 
 from __future__ import annotations
 
-import os
 import signal
 import time
 import traceback
@@ -14,9 +13,10 @@ import msgpack
 import zmq
 
 from fedhub.runtime import protocol
-from fedhub.runtime.procs import kill_pid, proc_state
 from fedhub.runtime.errors import SupervisorError
+from fedhub.runtime.procs import kill_pid, proc_state
 from fedhub.runtime.system import ActorRecord
+
 
 def describe_exit(code: int | None) -> str:
     if code is None:
