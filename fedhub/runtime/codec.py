@@ -45,10 +45,9 @@ def register_handle(cls: type, from_wire) -> None:
     _handle_type, _handle_from_wire = cls, from_wire
 
 
-def _array_record(arr: np.ndarray, buffers: list, tag: str | None = None,
-                  pack=None) -> bytes:
-    """The ext record of `arr` (its frame index, dtype, shape); its memory goes to `buffers`.
-    `pack`: the calling encoder's record Packer (a fresh `packb` otherwise)."""
+def _array_record(arr: np.ndarray, buffers: list, pack) -> bytes:
+    """The ext record of `arr` (its frame index, dtype, shape), packed by `pack` (the calling
+    encoder's record Packer); its memory goes to `buffers`."""
     if arr.dtype.kind in "OV":
         raise CodecError(
             f"cannot encode a numpy array of dtype {arr.dtype}: object and structured dtypes "
@@ -59,8 +58,7 @@ def _array_record(arr: np.ndarray, buffers: list, tag: str | None = None,
     # A flat uint8 view works for every dtype, incl. datetime64 and 0-d arrays.
     flat = arr.reshape(-1).view(np.uint8)
     buffers.append(flat)
-    rec = (len(buffers) - 1, tag or arr.dtype.str, list(arr.shape))
-    return pack(rec) if pack is not None else msgpack.packb(rec, use_bin_type=True)
+    return pack((len(buffers) - 1, arr.dtype.str, list(arr.shape)))
 
 
 def _tensor_record(t, buffers: list) -> bytes:
@@ -92,8 +90,7 @@ class _Encoder:
     def default(self, obj):
         buffers = self.buffers
         if isinstance(obj, np.ndarray):
-            return msgpack.ExtType(EXT_NDARRAY, _array_record(obj, buffers, None,
-                                                              self.pack_record))
+            return msgpack.ExtType(EXT_NDARRAY, _array_record(obj, buffers, self.pack_record))
         if isinstance(obj, np.generic):
             if obj.dtype.kind in "OV":
                 raise CodecError(f"cannot encode numpy scalar of dtype {obj.dtype}")
