@@ -35,8 +35,8 @@ PROC_LOOK_S = 0.02
 #: 6-round kill=1/s run 112 s, 28 s with this wait; docs/benchmarks.md, "Ray mode", ninth
 #: session). So after such a death the first probe waits this long.
 SEEN_DEATH_WAIT_S = 0.5
-# `wait_alive`'s probes: the first two at this interval, then each wait doubled up to the max;
-# the latest few stay outstanding (any may answer first).
+# `wait_alive`'s probes: the first gap between two probes is this, each next one doubled up
+# to the max; the latest few stay outstanding (any may answer first).
 _ALIVE_PROBE_S = 0.05
 _ALIVE_PROBE_MAX_S = 0.2
 _ALIVE_PROBES_KEPT = 8
