@@ -332,3 +332,22 @@ def test_the_reference_names_types_not_their_wrappers():
         assert "Annotated" not in config.allowed_text(info), path
     info = dict((p, i) for p, _t, _d, i in config.iter_fields())["dqn.grad_clip"]
     assert config.allowed_text(info).startswith("number or null")
+
+
+def test_a_key_given_twice_is_refused_with_both_lines(tmp_path):
+    p = tmp_path / "dup.yaml"
+    p.write_text("run:\n  rounds: 2\n  seed: 1\n  rounds: 3\n")
+    with pytest.raises(config.ConfigError, match=r"'rounds' is given twice \(lines 2 and 4\)"):
+        config.load(p)
+    # a YAML merge key may be overridden: that is YAML, not a duplicate
+    merged = config.load_yaml("base: &b {rounds: 2, seed: 1}\nrun:\n  <<: *b\n  rounds: 3\n")
+    assert merged["run"] == {"rounds": 3, "seed": 1}
+
+
+def test_a_sweep_spec_with_a_key_given_twice_is_refused(tmp_path):
+    from fedhub.study import spec
+
+    p = tmp_path / "s.yaml"
+    p.write_text("name: s\nbase: smoke\nbase: pd_chem\nseeds: [0]\n")
+    with pytest.raises(spec.SpecError, match="'base' is given twice"):
+        spec.load_spec(p)

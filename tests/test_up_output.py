@@ -158,3 +158,59 @@ def test_header_says_when_each_local_step_draws_its_own_minibatch(tmp_path):
     # Assert
     assert " b=16 B=" in plain and "per step" not in plain and plain.startswith("fedhub up: starting")
     assert " b=16 per step ×3 B=" in step and step.startswith("fedhub up: resuming")
+
+
+# ---- a resume continues the same run: only how it goes on may change ---------------------------
+
+
+def _stopped_run_dir(tmp_path):
+    """A run dir as `fedhub up` leaves it before its first round commits: its config only."""
+    from fedhub import config
+
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / rundir.CONFIG).write_text(config.dump(config.load(SMOKE)))
+    return d
+
+
+@pytest.mark.parametrize("flags, field", [(["--seed", "99"], "run.seed: 7 -> 99"),
+                                          (["--set", "topology.clusters=3"], "topology.clusters: 2 -> 3"),
+                                          (["--set", "dqn.hidden=[16]"], "dqn.hidden"),
+                                          (["--set", "protocol.K=2"], "protocol.K: 4 -> 2")])
+def test_resume_refuses_a_changed_study_before_writing_anything(tmp_path, flags, field):
+    d = _stopped_run_dir(tmp_path)
+    def files():  # the lock file (an flock taken to look) aside
+        return sorted(p.name for p in d.iterdir() if p.name != ".lock"), (d / rundir.CONFIG).read_bytes()
+
+    before = files()
+    # Execute
+    res = subprocess.run([sys.executable, "-m", "fedhub", "up", "--resume", str(d), "--no-tui",
+                          *flags], capture_output=True, text=True, timeout=TIMEOUT)
+    # Assert: exit 2 naming the field, the run dir as it was
+    assert res.returncode == 2, res.stderr
+    assert field in res.stderr and "a resume may change only" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert files() == before
+
+
+def test_resume_takes_what_only_changes_how_the_run_goes_on(tmp_path):
+    from fedhub.job import prepare
+
+    d = _stopped_run_dir(tmp_path)
+    # Execute
+    job = prepare.prepare(run_dir=d, resume=True, overrides=[
+        "run.rounds=9", "runtime.mode=local", "logging.tensorboard=true", "run.checkpoint_every=1"])
+    # Assert
+    assert (job.cfg.run.rounds, job.cfg.runtime.mode, job.cfg.logging.tensorboard) == (9, "local", True)
+
+
+def test_the_driver_refuses_a_changed_config_on_resume_too(tmp_path):
+    from fedhub import config
+    from fedhub.job import driver
+
+    d = _stopped_run_dir(tmp_path)
+    before = (d / rundir.CONFIG).read_bytes()
+    # Execute / Assert: the library path checks the same rule, before the config is rewritten
+    with pytest.raises(driver.RunError, match=r"run.seed: 7 -> 8"):
+        driver.train(config.load(SMOKE, ["run.seed=8"]), d, resume=True)
+    assert (d / rundir.CONFIG).read_bytes() == before

@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(rounds done count towards it; annealed lr and ε follow the new total)")
     parser.add_argument("--more", type=int, metavar="N",
                         help="with --resume: train N rounds beyond those done (run.rounds = done + N)")
-    parser.add_argument("--seed", type=int, help="override run.seed")
+    parser.add_argument("--seed", type=int, help="override run.seed (not with --resume)")
     parser.add_argument("--mode", choices=("process", "local", "ray"), help="override runtime.mode")
     parser.add_argument("--ray-address", metavar="auto|HOST:PORT",
                         help="ray mode: join this Ray cluster (default: start a local one)")
@@ -53,7 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "byzantine=scale:50,who=learner:c0:1 (fedhub.job.chaos; each fault "
                              "is an event)")
     parser.add_argument("--resume", metavar="RUN_DIR",
-                        help="continue a run from its last checkpoint (its config.yaml is used)")
+                        help="continue a stopped run from its newest complete state (its "
+                        "config.yaml is used; --set may change only run.rounds, "
+                        "run.checkpoint_every, runtime.*, logging.* and placement.*)")
 
 
 class Output:

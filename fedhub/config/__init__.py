@@ -28,12 +28,14 @@ from __future__ import annotations
 
 from fedhub.config.aggregation import AggregationConfig, CheckConfig, StrategyConfig
 from fedhub.config.describe import (
+    RESUME_MAY_CHANGE,
     allowed_text,
     cross_field_rules,
     did_you_mean,
     from_dict,
     iter_fields,
     json_schema,
+    resume_changes,
     to_dict,
 )
 from fedhub.config.files import (
@@ -42,6 +44,7 @@ from fedhub.config.files import (
     commented,
     dump,
     load,
+    load_yaml,
     loads,
     parse_override,
     resolve,
@@ -105,9 +108,12 @@ __all__ = [
     "iter_fields",
     "json_schema",
     "load",
+    "load_yaml",
     "loads",
     "parse_override",
     "resolve",
+    "resume_changes",
+    "RESUME_MAY_CHANGE",
     "section_of",
     "to_dict",
 ]

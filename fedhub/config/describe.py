@@ -203,3 +203,34 @@ def to_dict(cfg: BaseModel) -> dict:
     return cfg.model_dump(mode="json")
 
 
+
+
+#: The fields a resumed run may take from its session (`--rounds`, `--set runtime.mode=...`):
+#: how long it runs, how it checkpoints, how its actors run and what it logs. Every other field
+#: made the state it continues from (the seed, the world, the topology, the protocol, the
+#: network, ...); changing one would continue a different run from this one's state.
+RESUME_MAY_CHANGE = ("run.name", "run.rounds", "run.checkpoint_every", "run.runs_root",
+                     "runtime.", "logging.", "placement.")
+
+
+def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(data, dict):
+        return {prefix[:-1]: data}
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        out.update(_flat(value, f"{prefix}{key}."))
+    return out
+
+
+def resume_changes(saved: Config, new: Config) -> list[str]:
+    """What `new` changes of a run's `saved` config that a resume may not (`RESUME_MAY_CHANGE`),
+    one "path: saved -> new" each."""
+    a, b = _flat(to_dict(saved)), _flat(to_dict(new))
+
+    def may(key: str) -> bool:
+        return any(key == p or (p.endswith(".") and key.startswith(p)) for p in RESUME_MAY_CHANGE)
+
+    missing = object()
+    return [f"{key}: {a.get(key, '(unset)')!r} -> {b.get(key, '(unset)')!r}"
+            for key in sorted(a.keys() | b.keys())
+            if a.get(key, missing) != b.get(key, missing) and not may(key)]

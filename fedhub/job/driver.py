@@ -111,7 +111,20 @@ def init_system(run_dir: Path, cfg: config_mod.Config):
 def resume_point(cfg: config_mod.Config, run_dir: str | os.PathLike) -> dict:
     """Where a run continues: the newest complete global state (per-round commit or checkpoint)
     and the rows already written. Raises `RunError` naming the damaged files when the run dir
-    has progress that cannot be continued; `finished` says the run has nothing left to do."""
+    has progress that cannot be continued, or the fields `cfg` changes that a resume may not
+    (`config.resume_changes`); `finished` says the run has nothing left to do."""
+    saved_path = rundir.RunDir(run_dir).config_path
+    try:
+        saved = config_mod.load(saved_path, check_env=False)
+    except config_mod.ConfigError as exc:
+        raise RunError(f"cannot resume {str(run_dir)!r}: its {rundir.CONFIG} is not a valid "
+                       f"config: {exc}") from None
+    changed = config_mod.resume_changes(saved, cfg)
+    if changed:
+        may = ", ".join(p + ("*" if p.endswith(".") else "") for p in config_mod.RESUME_MAY_CHANGE)
+        raise RunError(f"cannot resume {str(run_dir)!r} with a changed {'; '.join(changed)}: its "
+                       f"state was made with the run's own config; a resume may change only "
+                       f"{may} (start a new run for the rest)")
     try:
         return rundir.resume_check(run_dir, cfg.run.rounds)
     except rundir.RunDirError as exc:

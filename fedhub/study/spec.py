@@ -116,9 +116,11 @@ def _valid_key(key: str) -> bool:
 
 def load_spec(path: str | Path) -> Spec:
     """Parse and check a spec file; every trial's config is loaded once (validation)."""
+    from fedhub import config
+
     p = Path(path)
     try:
-        data = yaml.safe_load(p.read_text())
+        data = config.load_yaml(p.read_text())
     except OSError as exc:
         raise SpecError(f"{p}: cannot read: {exc.strerror}") from None
     except yaml.YAMLError as exc:

@@ -291,7 +291,12 @@ def load_profiles(name_or_path: str | os.PathLike = "default") -> Profiles:
 def _load_file(path: Path) -> Profiles:
     if not path.is_file():
         raise EnergyProfileError(f"energy profile file {str(path)!r} does not exist")
-    doc = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    from fedhub.config.files import load_yaml  # here: the config package imports this one
+
+    try:
+        doc = load_yaml(path.read_text(encoding="utf-8")) or {}
+    except yaml.YAMLError as exc:
+        raise EnergyProfileError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(doc, dict):
         raise EnergyProfileError(f"{path}: expected a mapping with 'compute' and/or 'radio'")
     sections = _validate(_ProfileFile, doc, str(path))
