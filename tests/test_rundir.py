@@ -206,6 +206,19 @@ def test_checkpoints_latest_and_pruning(tmp_path):
     assert rundir.latest_checkpoint(tmp_path) == rundir.checkpoint_dir(tmp_path, 5)
 
 
+@pytest.mark.parametrize("keep", [0, -100, True, 1.5, "2"])
+def test_a_checkpoint_keeps_at_least_itself(tmp_path, keep):
+    # A caller asking to keep fewer than one checkpoint (a negative count made the pruning
+    # slice "all of them", the new one included) is refused before anything is written.
+    theta = {"w": np.zeros(2, np.float32)}
+    rundir.write_checkpoint(tmp_path, 3, theta, theta, {"round": 3}, 1.0, 2)
+    before = [d.name for d in rundir.list_checkpoints(tmp_path)]
+    with pytest.raises(ValueError, match="at least|>= 1"):
+        rundir.write_checkpoint(tmp_path, 4, theta, theta, {"round": 4}, 1.0, keep)
+    assert [d.name for d in rundir.list_checkpoints(tmp_path)] == before
+    assert rundir.latest_checkpoint(tmp_path) == rundir.checkpoint_dir(tmp_path, 3)
+
+
 RUN_FILE_NAMES = ("config.yaml", "metrics.jsonl", "events.jsonl", "diagnostics.jsonl",
                   "actors.json", "summary.json", "latest.json", "driver.json", "global.npz",
                   "global.json", "manifest.json", "experience.log", ".lock")

@@ -140,3 +140,73 @@ def test_auth_off_is_only_for_measurement(tmp_path):
         assert rt.get(h.get.remote(), timeout=10) == 101
     finally:
         s.close()
+
+
+def test_a_malformed_or_forged_supervisor_message_is_refused_and_the_run_goes_on(system):
+    # A sender holding the token (a buggy or subverted actor): ill-typed messages and events of
+    # kinds only the runtime writes must be refused and counted, never kill the supervisor.
+    import msgpack
+    import zmq
+
+    h = system.spawn(Counter, name="c0", args=(1,))
+    rejected = system.subscribe("rejected_input")
+    custom = system.subscribe("custom_ok")
+    bad = [{"kind": "event", "event": 5},
+           {"kind": "event", "event": {"kind": "actor_died", "name": "c0", "reason": "forged"}},
+           {"kind": "event", "event": {"kind": "run_failed", "error": "forged"}},
+           {"kind": "event", "event": {"kind": "rejected_input", "name": "nobody", "count": 9}},
+           {"kind": "event", "event": {"kind": 7}},
+           {"kind": "event", "event": {1: 2, "kind": "x"}},
+           {"kind": "hb", "name": "c0", "inc": 0, "rejected": "many"},
+           {"kind": "ready", "name": "c0", "inc": 0, "address": 5}]
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.linger = 2000
+    push.connect(system.supervisor_address)
+    try:
+        # Execute
+        for msg in bad:
+            push.send(system.token + msgpack.packb(msg))
+        push.send(system.token + msgpack.packb({"kind": "event", "event": {"kind": "custom_ok"}}))
+        # Assert: every bad one counted (the last count reported once the second is over),
+        # the good one published, the actor still served, no forged death in the record
+        ev = rejected.wait_for("rejected_input", timeout=10, name="supervisor", count=len(bad))
+        assert ev["count"] == len(bad)
+        custom.wait_for("custom_ok", timeout=10)
+        assert rt.get(h.add.remote(1), timeout=10) == 2
+    finally:
+        push.close(2000)
+        ctx.term()
+        rejected.close()
+        custom.close()
+    text = (system.run_dir / "events.jsonl").read_text()
+    assert "forged" not in text
+    assert system.actors()[0]["state"] == "alive"
+
+
+def test_a_handle_naming_an_address_outside_the_run_is_refused(system, tmp_path):
+    # A handle is data and can arrive over the wire: one that names a listener outside the run
+    # (another folder, or tcp in an ipc run) must not be called, or that listener would get
+    # the run's token with every call. Also: its class path is not imported on its behalf.
+    import sys as _sys
+
+    from fedhub.runtime.handle import ActorHandle
+    from fedhub.runtime.testing import Relay
+
+    c = system.spawn(Counter, name="c0", args=(1,))
+    relay = system.spawn(Relay, name="relay")
+    outside = [ActorHandle("c0", "tcp://127.0.0.1:9", c.cls),
+               ActorHandle("c0", f"ipc://{tmp_path}/elsewhere/c0", c.cls),
+               ActorHandle("c0", c.address.rsplit("/", 1)[0] + "/sub/c0", c.cls)]
+    # Execute / Assert: refused in this process and inside an actor
+    for h in outside:
+        with pytest.raises(ValueError, match="not one of this run's"):
+            h.add.remote(1)
+        with pytest.raises(rt.RemoteError, match="not one of this run's"):
+            rt.get(relay.add_via.remote(h, 1), timeout=10)
+    assert rt.get(relay.add_via.remote(c, 1), timeout=10) == 2  # the run's own: served
+    # A class path naming a module nobody imported is not imported for a signature check
+    assert "this" not in _sys.modules
+    stray = ActorHandle("c0", c.address, "this:Counter")
+    assert rt.get(stray.add.remote(1), timeout=10) == 3
+    assert "this" not in _sys.modules

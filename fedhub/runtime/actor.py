@@ -386,7 +386,8 @@ def child_main(spec_bytes: bytes) -> None:
 
     # Calls made from inside this actor (to other actors) use this process's own client.
     client_mod.set_client(client_mod.Client(ctx, spec["events"], spec.get("client_curve"),
-                                            spec["max_message_bytes"], spec.get("token", b"")))
+                                            spec["max_message_bytes"], spec.get("token", b""),
+                                            spec.get("actors_at")))
     try:
         cls = resolve_class(spec["cls"])
     except Exception:

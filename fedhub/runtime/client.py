@@ -86,7 +86,7 @@ class Client(pending.PendingCalls):
     """Per-process caller state (thread-safe; calls from several threads are serialised)."""
 
     def __init__(self, ctx: zmq.Context, events_address: str | None, curve: dict | None = None,
-                 max_message_bytes: int = 1 << 30, token: bytes = b""):
+                 max_message_bytes: int = 1 << 30, token: bytes = b"", actors_at: str | None = None):
         self.pid = os.getpid()
         self.token = token  # the run's secret: prefixes every call header (protocol.py)
         self.ctx = ctx
@@ -115,6 +115,11 @@ class Client(pending.PendingCalls):
             # that was never read does not signal its first message).
             self._sub_fd = self.sub.get(zmq.FD)
             self.poller.register(self._sub_fd, zmq.POLLIN)
+        # Where the run's actors are (an address prefix: `ipc://<sock dir>/` or
+        # `tcp://<host>:`): a handle, which may have come over the wire, naming an address
+        # elsewhere is refused, so that no message can point a caller at a listener outside the
+        # run (which would receive the run's token with every call).
+        self.actors_at = actors_at
         self.closed = False
         self.failed: BaseException | None = None  # the supervisor failed: every call fails
         self._events_seen = 0.0
@@ -122,9 +127,19 @@ class Client(pending.PendingCalls):
             self._drain_events()
 
     # -- sockets ------------------------------------------------------------------------
+    def _check_address(self, address: str) -> None:
+        at = self.actors_at
+        if at is None:
+            return
+        rest = address[len(at):] if address.startswith(at) else None
+        if not rest or "/" in rest:  # ipc: not in a folder below the run's socket folder
+            raise ValueError(f"actor address {address!r} is not one of this run's ({at}...): "
+                             "refused")
+
     def _socket(self, address: str) -> zmq.Socket:
         s = self.socks.get(address)
         if s is None:
+            self._check_address(address)
             s = self.ctx.socket(zmq.DEALER)
             s.linger = 0
             s.reconnect_ivl = 20          # ms: a restarted actor is reached quickly

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import sys
 from typing import Any
 
 from fedhub.runtime import client as _client
@@ -22,12 +23,19 @@ def class_path(cls: type) -> str:
     return f"{cls.__module__}:{cls.__qualname__}"
 
 
-def resolve_class(path: str):
-    """Import `module:qualname`; raises ImportError/AttributeError with the path in the message."""
+def resolve_class(path: str, *, imported_only: bool = False):
+    """Import `module:qualname`; raises ImportError/AttributeError with the path in the message.
+    `imported_only`: look only in modules this process has already imported (a path that came
+    in a handle over the wire must not make a process import what the sender names)."""
     cls = _class_cache.get(path)
     if cls is None:
         module, _, qualname = path.partition(":")
-        obj = importlib.import_module(module)
+        if imported_only:
+            obj = sys.modules.get(module)
+            if obj is None:
+                raise ImportError(f"{module!r} is not imported in this process")
+        else:
+            obj = importlib.import_module(module)
         for part in qualname.split("."):
             obj = getattr(obj, part)
         cls = _class_cache[path] = obj
@@ -42,7 +50,7 @@ def _method_sig(path: str, method: str):
     except KeyError:
         pass
     try:
-        cls = resolve_class(path)
+        cls = resolve_class(path, imported_only=True)  # the actor classes are imported by now
     except Exception:
         sig = None
     else:

@@ -126,8 +126,9 @@ class ProcessSystem(Supervision, System):
         # multiprocessing pipe to the child, never argv, environ or a file); every call and
         # supervisor message must start with it. `auth=False` (measurement only) sends none.
         self.token = secrets.token_bytes(protocol.TOKEN_BYTES) if auth else b""
-        self._sup_rejected = 0
+        self._sup_rejected = self._sup_reject_told = 0
         self._sup_reject_reported = 0.0
+        self._sup_reject_reason = ""
         self.transport, self.host = transport, host
         self.heartbeat_interval = float(heartbeat_interval)
         self.heartbeat_liveness = int(heartbeat_liveness)
@@ -159,8 +160,10 @@ class ProcessSystem(Supervision, System):
         self._pub.linger = 0
         self._pub.sndhwm = 100_000
         self._pub.bind(self.events_address)
+        self.actors_at = (f"ipc://{self.sock_dir}/" if transport == "ipc"
+                          else f"tcp://{host}:")
         self.client = client_mod.Client(self.ctx, self.events_address, self._curve_client,
-                                        self.max_message_bytes, self.token)
+                                        self.max_message_bytes, self.token, self.actors_at)
         client_mod.set_client(self.client)
         self._closing = False
         self._wake_r, self._wake_w = socket.socketpair()
@@ -241,7 +244,8 @@ class ProcessSystem(Supervision, System):
         return msgpack.packb({
             "name": rec.name, "cls": rec.cls, "args": rec.args, "incarnation": rec.incarnation,
             "address": rec.address, "supervisor": self.supervisor_address,
-            "events": self.events_address, "supervisor_pid": os.getpid(),
+            "events": self.events_address, "actors_at": self.actors_at,
+            "supervisor_pid": os.getpid(),
             "heartbeat_interval": self.heartbeat_interval,
             "max_message_bytes": self.max_message_bytes, "threads": self.threads_per_actor,
             "allocator": self.allocator,

@@ -44,6 +44,7 @@ import traceback
 
 from fedhub.runtime import allocator as allocator_mod
 from fedhub.runtime import client as client_mod
+from fedhub.runtime import runlog
 from fedhub.runtime.errors import (
     SpawnError,
     SupervisorError,
@@ -374,9 +375,17 @@ class RaySystem(System):
             events = self.ray.get(ref)
         except Exception:
             return
+        refused = []
         for ev in events:
-            kind = ev.pop("kind")
-            self._event(kind, **ev)
+            try:
+                kind, fields = runlog.actor_event(ev)
+            except ValueError as exc:
+                refused.append(str(exc))
+                continue
+            self._event(kind, **fields)
+        if refused:
+            self._event("rejected_input", name="event_sink", reason=refused[-1],
+                        since_last=len(refused))
 
     def _on_alive(self, name: str, info: dict) -> bool:
         with self._lock:

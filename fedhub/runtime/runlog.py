@@ -16,6 +16,34 @@ from fedhub.runtime.errors import GetTimeout
 EVENTS_FILE = "events.jsonl"
 ACTORS_FILE = "actors.json"
 
+#: Events only the runtime (its supervisor) and the job's driver write: an actor's own events
+#: (`rt.emit` inside an actor) may not take these kinds, so that no message on the supervisor
+#: channel can make a death, a restart or a run's end appear in the record.
+OWN_EVENTS = frozenset({
+    "actor_started", "actor_died", "actor_restarted", "actor_gave_up", "actor_busy",
+    "supervisor_stalled", "run_started", "run_failed", "run_stopped", "run_finished",
+    "round_redriven", "round_rewound", "checkpoint", "fault_injected", "fault_injection_error",
+})
+MAX_EVENT_KIND = 64
+
+
+def actor_event(ev) -> tuple[str, dict]:
+    """An event as an actor sent it, checked: `(kind, fields)`, or ValueError saying why it is
+    refused. The kind is a short snake_case name and not one of `OWN_EVENTS` (`rejected_input`
+    may come from an actor: it counts what it refused); the fields are keyed by strings; the
+    time is the log's own."""
+    if not isinstance(ev, dict) or not all(isinstance(k, str) for k in ev):
+        raise ValueError("an event is a mapping with string keys")
+    fields = dict(ev)
+    kind = fields.pop("kind", None)
+    fields.pop("t", None)
+    if not (isinstance(kind, str) and 0 < len(kind) <= MAX_EVENT_KIND and kind.isascii()
+            and kind.replace("_", "").isalnum() and kind.islower()):
+        raise ValueError(f"an event kind is a short snake_case name, got {str(kind)[:40]!r}")
+    if kind in OWN_EVENTS:
+        raise ValueError(f"an actor may not emit {kind!r} events (the runtime's own)")
+    return kind, fields
+
 
 @contextlib.contextmanager
 def naming_errors(path: Path):

@@ -12,7 +12,7 @@ import traceback
 import msgpack
 import zmq
 
-from fedhub.runtime import protocol
+from fedhub.runtime import protocol, runlog
 from fedhub.runtime.errors import SupervisorError
 from fedhub.runtime.procs import kill_pid, proc_state
 from fedhub.runtime.system import ActorRecord
@@ -111,6 +111,7 @@ class Supervision:
             if time.monotonic() - last_liveness >= tick:
                 last_liveness = time.monotonic()
                 self._check_liveness()
+                self._flush_sup_rejects()
             now = last_pass = time.monotonic()
             if self._table_dirty and (now - last_table >= 1.0 or self._state_changed):
                 self._table_dirty = self._state_changed = False
@@ -135,24 +136,41 @@ class Supervision:
         except Exception:
             self._reject_sup("undecodable supervisor message")
             return
+        try:
+            self._dispatch(kind, name, msg)
+        except (TypeError, ValueError, KeyError, AttributeError):
+            self._reject_sup(f"malformed supervisor message of kind {str(kind)[:40]!r}")
+
+    def _dispatch(self, kind, name, msg: dict) -> None:
+        """One authenticated message (an event, a heartbeat, `ready`, `start_failed`); a field of
+        the wrong type raises (TypeError, ValueError, KeyError) and the message is refused."""
         if kind == "event":
-            ev = dict(msg["event"])
-            k = ev.pop("kind")
-            if k == "rejected_input" and ev.get("name") in self._records:
-                self._records[ev["name"]].rejected = ev.get("count", 0)
+            try:
+                k, ev = runlog.actor_event(msg["event"])
+            except ValueError as exc:
+                self._reject_sup(str(exc))
+                return
+            if k == "rejected_input":
+                count = int(ev.get("count", 0))
+                if ev.get("name") not in self._records:
+                    raise ValueError("rejected_input names no actor of the run")
+                self._records[ev["name"]].rejected = count
                 self._table_dirty = True
             self._event(k, **ev)
             return
-        rec = self._records.get(name)
+        rec = self._records.get(name) if isinstance(name, str) else None
         if rec is None or msg.get("inc") != rec.incarnation:
             return
         if kind == "hb":
+            rejected = int(msg.get("rejected", 0))
             rec.last_seen = time.monotonic()
             rec.cpu_seen = rec.busy_since = None
             rec.last_heartbeat = time.time()
-            rec.rejected = max(rec.rejected, int(msg.get("rejected", 0)))
+            rec.rejected = max(rec.rejected, rejected)
             self._table_dirty = True
         elif kind == "ready":
+            if not isinstance(msg["address"], str):
+                raise TypeError("an address is a string")
             with self._lock:
                 if self._closing:
                     return
@@ -171,18 +189,25 @@ class Supervision:
                 self._event("actor_started", name=name, pid=rec.pid, incarnation=0)
             rec.ready.set()
         elif kind == "start_failed":
-            rec.start_error = f"{msg.get('stage')}: {msg.get('error', '').strip()}\n" \
+            rec.start_error = f"{msg.get('stage')}: {str(msg.get('error', '')).strip()}\n" \
                               f"{msg.get('traceback', '')}"
 
     def _reject_sup(self, reason: str) -> None:
-        """Count a message on the supervisor channel that is not from the run (one
-        `rejected_input` event a second at most, with the exact running count)."""
+        """Count a message on the supervisor channel that is not from the run or not well formed
+        (one `rejected_input` event a second at most, with the exact running count; the loop
+        reports the rest once the second is over: `_flush_sup_rejects`)."""
         self._sup_rejected += 1
+        self._sup_reject_reason = reason
+        self._flush_sup_rejects()
+
+    def _flush_sup_rejects(self) -> None:
         now = time.monotonic()
-        if now - self._sup_reject_reported >= 1.0:
+        if self._sup_rejected > self._sup_reject_told and now - self._sup_reject_reported >= 1.0:
             self._sup_reject_reported = now
-            self._event("rejected_input", name="supervisor", reason=reason,
-                        count=self._sup_rejected)
+            self._event("rejected_input", name="supervisor", reason=self._sup_reject_reason,
+                        count=self._sup_rejected,
+                        since_last=self._sup_rejected - self._sup_reject_told)
+            self._sup_reject_told = self._sup_rejected
 
     def _mark_changed(self) -> None:
         self._table_dirty = self._state_changed = True

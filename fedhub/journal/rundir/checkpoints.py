@@ -123,7 +123,9 @@ def write_checkpoint(run_dir: PathLike, t: int, theta: dict, target: dict, state
                      wall_time_s: float, keep: int, strategy: dict | None = None,
                      moments: dict | None = None) -> Path:
     """Checkpoint `round-<t>/` (the global files and `driver.json`) as one generation, then
-    `latest.json`, then the oldest beyond `keep` removed: each step atomic."""
+    `latest.json`, then the oldest beyond `keep` (at least 1: the new one) removed: each step
+    atomic."""
+    keep = _keep(keep)
     files = _global_files(theta, target, state, strategy, moments)
     files[DRIVER] = dumps({"round": int(t), "wall_time_s": float(wall_time_s)}).encode()
     d = generations.commit_dir(checkpoint_dir(run_dir, t), files, thing="checkpoint",
@@ -244,8 +246,15 @@ def read_driver_state(d: PathLike) -> dict[str, Any]:
     return rec
 
 
+def _keep(keep) -> int:
+    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+        raise ValueError(f"checkpoints to keep must be an integer >= 1, got {keep!r}")
+    return keep
+
+
 def mark_latest(run_dir: PathLike, d: PathLike, t: int, keep: int) -> None:
-    """Name `d` the newest complete checkpoint (written last), then drop all but `keep`."""
+    """Name `d` the newest complete checkpoint (written last), then drop all but `keep` (>= 1)."""
+    keep = _keep(keep)
     generations.commit_file(checkpoints_dir(run_dir) / LATEST,
                             dumps({"round": int(t), "dir": Path(d).name}).encode(), thing="latest")
     for old in list_checkpoints(run_dir)[:-keep]:
