@@ -108,6 +108,46 @@ def test_sweep_runs_a_2x1_grid_and_resumes(tmp_path, capsys):
         assert len(list(csv.DictReader(f))) == 2
 
 
+def test_ctrl_c_stops_a_sweep_with_a_line_not_a_traceback_and_leaves_no_worker(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    p = write_spec(tmp_path / "s.yaml", set={**TINY_SET, "run.rounds": 400})
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "fedhub", "sweep", str(p), "--out", str(out),
+                             "--workers", "1", "--no-progress"], start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "trials").glob("*/metrics.jsonl")) and time.monotonic() < deadline:
+            time.sleep(0.2)  # a trial is under way
+        assert time.monotonic() < deadline, "no trial started"
+        # Execute: what a terminal's Ctrl-C does (SIGINT to the whole foreground group)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+    # Assert
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "run the same command again" in err.lower()
+    assert "Traceback" not in err
+    left = ""
+    for _ in range(50):  # a forkserver notices its parent's exit at its next read
+        left = subprocess.run(["ps", "-o", "pid,args", "-g", str(proc.pid), "--no-headers"],
+                              capture_output=True, text=True).stdout.strip()
+        if not left:
+            break
+        time.sleep(0.2)
+    if left:
+        os.killpg(proc.pid, signal.SIGKILL)  # clean up before failing
+    assert not left, f"left running after the interrupted sweep: {left}"
+
+
 def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     good = tmp_path / "good.yaml"
     bad = tmp_path / "bad.yaml"

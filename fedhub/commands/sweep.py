@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
 HELP = "run a sweep (a YAML spec: base config, grid of dotted keys, seeds) into one results table"
@@ -75,6 +76,13 @@ def run(args: argparse.Namespace) -> int:
         engine = sweep.LocalEngine(args.workers or os.cpu_count() or 1, timeout_s=args.trial_timeout)
     try:
         stats = sweep.run_sweep(spec, Path(args.out), engine, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the clean-up
+        done = sum(1 for t in spec.trials() if sweep.read_result(Path(args.out), t) is not None)
+        print(f"\nfedhub sweep: interrupted; {done} of {len(spec.trials())} trials have a result. "
+              f"Run the same command again to go on (results are kept, trials in flight resume "
+              f"from their run dirs)", file=sys.stderr)
+        return 130
     finally:
         getattr(engine, "close", lambda: None)()
     return 1 if stats["failed"] else 0

@@ -267,7 +267,11 @@ class LocalEngine:
                 submit()
                 broken = False
                 while running:
-                    done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                    try:
+                        done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                    except KeyboardInterrupt:
+                        _stop_workers(pool)  # their trials resume from their run dirs
+                        raise
                     for fut in done:
                         trial = running.pop(fut)
                         try:
@@ -280,6 +284,17 @@ class LocalEngine:
                         submit()
                 if not broken:
                     return
+
+
+def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """On an interrupt: end the workers now (a trial in flight is continued from its run dir by
+    the next `fedhub sweep` of the same spec) instead of waiting for their trials to finish."""
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        if proc.is_alive():
+            proc.kill()
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        proc.join(timeout=10)
 
 
 def run_sweep(spec: Spec, out: Path, engine, *, progress: bool = True, echo=print) -> dict:
