@@ -113,3 +113,37 @@ def test_several_runs_need_an_out_dir(tmp_path, capsys):
     write_metrics(tmp_path / "a")
     assert cli.main(["plot", str(tmp_path / "a"), str(tmp_path / "a")]) == 2
     assert "--out DIR" in capsys.readouterr().err
+
+
+def _world(run_dir, env: str) -> None:
+    (run_dir / "config.yaml").write_text(env)
+
+
+def test_runs_of_different_worlds_are_not_averaged(tmp_path, capsys):
+    for name in ("a", "b", "c", "d"):
+        write_metrics(tmp_path / name)
+    _world(tmp_path / "a", "env: {name: pd_chem}\n")
+    _world(tmp_path / "b", "env: {name: sd_fire}\n")
+    _world(tmp_path / "c", "env: {name: 'gymnasium:make', params: {id: CartPole-v1}}\n")
+    _world(tmp_path / "d", "env: {name: 'gymnasium:make', params: {id: Acrobot-v1}}\n")
+    for pair in (("a", "b"), ("c", "d")):
+        # Execute
+        rc = cli.main(["plot", *(str(tmp_path / x) for x in pair), "--out", str(tmp_path / "f")])
+        # Assert
+        assert rc == 2
+        assert "different worlds" in capsys.readouterr().err
+    # The same world twice (seeds) is what bands are for
+    _world(tmp_path / "b", "env: {name: pd_chem}\n")
+    assert cli.main(["plot", str(tmp_path / "a"), str(tmp_path / "b"), "--out",
+                     str(tmp_path / "f")]) == 0
+
+
+def test_the_film_hint_is_only_for_worlds_render_draws(tmp_path, capsys):
+    write_metrics(tmp_path / "a")
+    write_metrics(tmp_path / "c")
+    _world(tmp_path / "a", "env: {name: pd_chem}\n")
+    _world(tmp_path / "c", "env: {name: 'gymnasium:make', params: {id: CartPole-v1}}\n")
+    assert cli.main(["plot", str(tmp_path / "a")]) == 0
+    assert "fedhub render" in capsys.readouterr().err
+    assert cli.main(["plot", str(tmp_path / "c")]) == 0
+    assert "fedhub render" not in capsys.readouterr().err

@@ -214,3 +214,10 @@ def test_the_driver_refuses_a_changed_config_on_resume_too(tmp_path):
     with pytest.raises(driver.RunError, match=r"run.seed: 7 -> 8"):
         driver.train(config.load(SMOKE, ["run.seed=8"]), d, resume=True)
     assert (d / rundir.CONFIG).read_bytes() == before
+
+
+def test_the_end_lines_offer_a_film_only_of_a_world_render_draws(tmp_path):
+    summary = {"rounds": 3, "last_checkpoint": 2}
+    assert "fedhub render" in up.end_lines(summary, tmp_path, film=True)
+    assert "fedhub render" not in up.end_lines(summary, tmp_path, film=False)
+    assert "fedhub plot" in up.end_lines(summary, tmp_path, film=False)

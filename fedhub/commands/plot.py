@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for p in paths:
         print(p)
-    if len(args.run_dir) == 1:
+    if len(args.run_dir) == 1 and plot.builtin_world(args.run_dir[0]):
         print(f"an episode of its policy as a film: fedhub render --policy {args.run_dir[0]} "
               f"--out {paths[0].parent / 'episode.gif'}", file=sys.stderr)  # stdout: the paths
     return 0

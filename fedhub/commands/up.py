@@ -273,18 +273,24 @@ def run_job(job, args: argparse.Namespace, out: Output) -> int:
             signal.signal(s, h)
         for tracker in trackers:
             tracker.close()
-    out(end_lines(summary, run_dir))
+    from fedhub import envs
+
+    out(end_lines(summary, run_dir, film=envs.is_builtin(cfg.env.name)))
     return 0 if summary.get("stopped") else _verified(cfg, Path(run_dir), out)
 
 
-def end_lines(summary: dict, run_dir: Path) -> str:
-    """The summary once, then where to look next: the figures and a film of the policy."""
+def end_lines(summary: dict, run_dir: Path, film: bool = True) -> str:
+    """The summary once, then where to look next: the figures and (`film`: a built-in world,
+    which `fedhub render` draws) a film of the policy."""
     from fedhub.monitor.widgets import summary_text
 
     lines = [f"fedhub up: {summary_text(summary)} · {run_dir / rundir.SUMMARY}"]
     if summary.get("last_checkpoint") is not None:
-        lines.append(f"fedhub up: next: fedhub plot {run_dir} · a film of the policy: fedhub "
-                     f"render --policy {run_dir} --out {run_dir / 'figures' / 'episode.gif'}")
+        nxt = f"fedhub up: next: fedhub plot {run_dir}"
+        if film:
+            nxt += (f" · a film of the policy: fedhub render --policy {run_dir} --out "
+                    f"{run_dir / 'figures' / 'episode.gif'}")
+        lines.append(nxt)
     return "\n".join(lines)
 
 

@@ -69,6 +69,39 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunData:
     return data
 
 
+def _env_section(run_dir: str | os.PathLike[str]) -> dict | None:
+    from fedhub.config import load_yaml
+
+    try:
+        env = (load_yaml(rundir.RunDir(run_dir).config_path.read_text()) or {}).get("env") or {}
+    except Exception:  # unreadable or not YAML: the world is unknown
+        return None
+    return env if isinstance(env, dict) and isinstance(env.get("name", ""), str) else None
+
+
+def world_of(run_dir: str | os.PathLike[str]) -> str | None:
+    """The world the run flew, as its config.yaml says: a built-in's name, or a third-party
+    world's name with its parameters (`gymnasium:make(id='CartPole-v1')`); None if unreadable."""
+    from fedhub import envs
+
+    env = _env_section(run_dir)
+    if env is None:
+        return None
+    name = env.get("name", "pd_chem")
+    if envs.is_builtin(name):
+        return name
+    params = env.get("params") or {}
+    return f"{name}({', '.join(f'{k}={v!r}' for k, v in sorted(params.items()))})"
+
+
+def builtin_world(run_dir: str | os.PathLike[str]) -> bool:
+    """Whether the run flew a built-in world (which `fedhub render` draws)."""
+    from fedhub import envs
+
+    env = _env_section(run_dir)
+    return env is not None and envs.is_builtin(env.get("name", "pd_chem"))
+
+
 def _energy_terms(e: Any) -> dict[str, float]:
     e = e if isinstance(e, dict) else {}
     return {k: float(e[k]) if _is_num(e.get(k)) else 0.0 for k in ENERGY_TERMS}
@@ -174,8 +207,9 @@ def _success_figure(plt, datas: list[RunData], title: str):
         color, ls = REF_STYLE.get(name, ("tab:green", "-."))
         ax.axhline(value, color=color, ls=ls, lw=1.2, label=f"{name} policy ({value:.0%})")
     if not drawn:
-        ax.text(0.5, 0.5, "no evaluation rounds yet", ha="center", va="center",
-                transform=ax.transAxes)
+        some = any(success_of(d) for d in datas)
+        ax.text(0.5, 0.5, "no evaluation round that every run has" if some else
+                "no evaluation rounds yet", ha="center", va="center", transform=ax.transAxes)
     ax.set(xlabel="round", ylabel="test success rate", ylim=(-0.02, 1.02),
            title=f"{title}: test success vs the reference controllers")
     ax.grid(alpha=0.3)
@@ -269,6 +303,11 @@ def plot_runs(run_dirs, out_dir: str | os.PathLike[str], dpi: int = 120) -> list
     if not run_dirs:
         raise PlotError("no run dir given")
     datas = [load_run(d) for d in run_dirs]
+    worlds = {str(d): world_of(d) for d in run_dirs}
+    if len(set(worlds.values())) > 1:
+        said = ", ".join(f"{d}: {w or 'unreadable config'}" for d, w in worlds.items())
+        raise PlotError(f"the runs are of different worlds ({said}); a mean over them means "
+                        "nothing: plot each world's runs on their own")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names = [d.resolve().name for d in run_dirs]
