@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from fedhub import config as config_mod
-from fedhub.journal import rundir
+from fedhub.journal import generations, rundir
 
 CHECKPOINTS_KEPT = 2
 
@@ -258,17 +258,21 @@ class Driver:
         status = self.ask(lambda: self.topo.global_server.status.remote())
         self.first = int(status["completed"]) + 1
         # Rows after the state we continue from are produced again (truncated); the rows of the
-        # round the state holds may be missing (the supervisor died between the server's commit
-        # and writing them): the server kept that round's result.
+        # round the state holds may be missing, wholly or in part (the supervisor died between
+        # the server's commit and its global row, the last of the round's rows): then all of
+        # that round's rows go and are written again from the result the server kept.
+        held_rows_missing = (self.point is not None and self.first >= 1
+                             and self.point["rows_done"] == self.first - 2)
+        keep_before = self.first - 1 if held_rows_missing else self.first
         for name in (rundir.METRICS, rundir.DIAGNOSTICS):
-            rundir.truncate_rows(self.run_dir / name, self.first)
+            rundir.truncate_rows(self.run_dir / name, keep_before)
         self.metrics = rundir.JsonlWriter(self.run_dir / rundir.METRICS)
         self.diagnostics = rundir.JsonlWriter(self.run_dir / rundir.DIAGNOSTICS)
         self.completed = self.first - 1
         ck = rundir.latest_checkpoint(self.run_dir)
         if ck is not None:
             self.last_ckpt = rundir.checkpoint_round(ck)
-        if self.point is not None and self.point["rows_done"] == self.first - 2 and self.first >= 1:
+        if held_rows_missing:
             t = self.first - 1
             wire = self.ask(lambda: self.topo.global_server.run_round.remote(t))
             self.write(RoundResult.from_wire(wire), t)
@@ -385,14 +389,20 @@ class Driver:
         self.completed = server_round
 
     def write(self, res, t: int) -> None:
-        """Round t's rows and events into the run dir, then the trackers and `on_round`."""
+        """Round t's rows and events into the run dir, then the trackers and `on_round`. The
+        global row goes last: a round whose global row is there has all its rows (a resume
+        writes again every row of a round the server holds but whose global row is missing)."""
         with rundir.naming_errors(self.metrics.path):  # a failed write says which file
             for row in res.clusters:
                 self.metrics.write(row)
-            self.metrics.write(res.global_row)
+        generations.crash_point("rows/cluster rows")
         with rundir.naming_errors(self.diagnostics.path):
             for row in res.diagnostics:
                 self.diagnostics.write(row)
+        generations.crash_point("rows/diagnostics")
+        with rundir.naming_errors(self.metrics.path):
+            self.metrics.write(res.global_row)
+        generations.crash_point("rows/global row")
         for ev in res.events:
             ev = dict(ev)
             self.system.emit(ev.pop("kind"), **rundir.finite(ev))
