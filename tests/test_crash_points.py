@@ -187,8 +187,22 @@ def _old_log_format(d):
     return "format 1"
 
 
+def _row_field_renamed(d):
+    p = d / rundir.METRICS
+    text = p.read_text()
+    i = text.index('"budget_used"')
+    p.write_text(text[:i] + '"budget_usef"' + text[i + len('"budget_used"'):])  # one byte
+    return "budget_used missing or not an integer"
+
+
+def _summary_garbage(d):
+    (d / rundir.SUMMARY).write_bytes(b"\x00garbage{")
+    return "not a readable summary"
+
+
 @pytest.mark.parametrize("damage", [_damage_state, _damage_snapshot, _damage_header,
-                                    _log_a_round_twice, _no_state_left, _old_log_format],
+                                    _log_a_round_twice, _no_state_left, _old_log_format,
+                                    _row_field_renamed, _summary_garbage],
                          ids=lambda f: f.__name__.strip("_"))
 def test_verify_says_broken_and_names_each_kind_of_damage(finished_run, tmp_path, damage):
     # Prepare

@@ -177,3 +177,22 @@ def test_a_supervisor_thread_that_raises_ends_the_job_with_a_clear_error(tmp_pat
         s.close()
     events = rundir.read_jsonl(tmp_path / "run" / rundir.EVENTS)
     assert [e for e in events if e["kind"] == "supervisor_failed"]
+
+
+def test_a_full_disk_in_a_generation_commit_names_the_file(tmp_path):
+    # A write that fails without a file name (np.savez's zip writer, a flush) must still say
+    # which durable file it stopped, for a folder generation and for one file.
+    import errno
+
+    from fedhub.journal import generations
+
+    def full(_f):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError, match=r"No space left on device.*buffer\.npz") as exc:
+        generations.commit_dir(tmp_path / "snapshot-000005", {"a.json": b"{}", "buffer.npz": full},
+                               thing="snapshot")
+    assert exc.value.errno == errno.ENOSPC
+    with pytest.raises(OSError, match=r"summary\.json"):
+        generations.commit_file(tmp_path / "summary.json", full)
+    assert not (tmp_path / "snapshot-000005").exists() and not (tmp_path / "summary.json").exists()

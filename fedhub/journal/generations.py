@@ -43,6 +43,8 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import BinaryIO
 
+from fedhub.runtime import runlog
+
 __all__ = ["CRASH_AT", "CRASH_EXIT", "CRASH_ONCE", "CRASH_TRACE", "MANIFEST", "CrashInjected",
            "Series", "check_manifest", "commit_dir", "commit_file", "crash_point", "fsync_dir",
            "remove", "set_hook", "sweep"]
@@ -197,13 +199,14 @@ def commit_file(path: str | os.PathLike, content: Content, thing: str = "meta") 
     sweep(path.parent, path.name)  # a commit of this file a crash interrupted (one writer each)
     tmp = _tmp_name(path)
     try:
-        crash_point(f"{thing}/begin")
-        _write(tmp, content)
-        crash_point(f"{thing}/write")
-        os.replace(tmp, path)
-        crash_point(f"{thing}/rename")
-        fsync_dir(path.parent)
-        crash_point(f"{thing}/fsync dir")
+        with runlog.naming_errors(path):  # a full disk says which file it stopped
+            crash_point(f"{thing}/begin")
+            _write(tmp, content)
+            crash_point(f"{thing}/write")
+            os.replace(tmp, path)
+            crash_point(f"{thing}/rename")
+            fsync_dir(path.parent)
+            crash_point(f"{thing}/fsync dir")
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()
@@ -259,14 +262,16 @@ def _write_aside(final: Path, files: dict[str, Content], thing: str, extra: dict
     tmp = _tmp_name(final)
     tmp.mkdir()
     for name, content in files.items():
-        _write(tmp / name, content)  # each file fsynced as it is closed
+        with runlog.naming_errors(final / name):  # an I/O error names the file of the new generation
+            _write(tmp / name, content)  # each file fsynced as it is closed
         crash_point(f"{thing}/write {name}")
-    (tmp / MANIFEST).write_bytes(manifest_of(tmp, files, extra))
-    crash_point(f"{thing}/write {MANIFEST}")
-    with open(tmp / MANIFEST, "rb") as f:
-        os.fsync(f.fileno())
-    crash_point(f"{thing}/fsync {MANIFEST}")
-    fsync_dir(tmp)
+    with runlog.naming_errors(final / MANIFEST):
+        (tmp / MANIFEST).write_bytes(manifest_of(tmp, files, extra))
+        crash_point(f"{thing}/write {MANIFEST}")
+        with open(tmp / MANIFEST, "rb") as f:
+            os.fsync(f.fileno())
+        crash_point(f"{thing}/fsync {MANIFEST}")
+        fsync_dir(tmp)
     crash_point(f"{thing}/fsync folder")
     return tmp
 

@@ -57,8 +57,35 @@ def _ucr(indices: np.ndarray) -> float:
     return float(metrics.ucr(indices))
 
 
+#: The fields each kind of metrics row must have as integers for the checks below to read it.
+ROW_INTS = {"global": ("round",), "cluster": ("round", "cluster", "budget", "budget_used")}
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _readable_rows(rep: Report, rows: list[dict]) -> list[dict]:
+    """The rows whose kind's fields are there and integers; the others are problems (named by
+    their place among the rows and what is wrong), never an exception."""
+    kept, bad = [], []
+    for i, r in enumerate(rows):
+        need = ROW_INTS.get(r.get("kind"))
+        wrong = [k for k in need or () if not _is_int(r.get(k))]
+        if wrong:
+            bad.append((i + 1, r.get("kind"), r.get("round"), wrong))
+        else:
+            kept.append(r)
+    if bad:
+        i, kind, rnd, wrong = bad[0]
+        rep.problems.append(f"metrics: {len(bad)} {kind} rows cannot be read (first: row {i}, round "
+                            f"{rnd!r}: {', '.join(wrong)} missing or not an integer)")
+    return kept
+
+
 def _check_rows(rep: Report, rows: list[dict], n_clusters: int, budget: int) -> tuple[int, dict]:
     """Rounds once and in order, one row per cluster, budget exact; returns (rounds, ucr rows)."""
+    rows = _readable_rows(rep, rows)
     glob = [r for r in rows if r.get("kind") == "global"]
     rounds = [int(r["round"]) for r in glob]
     dup = sorted(t for t, n in collections.Counter(rounds).items() if n > 1)
@@ -187,7 +214,9 @@ def verify(run_dir: str | os.PathLike) -> Report:
     n, ucr_rows = _check_rows(rep, rows, n_clusters, budget)
     rep.facts.update(rounds=n, rounds_total=int(cfg.run.rounds), clusters=n_clusters, budget=budget)
     summ = rd.summary()
-    if summ is not None and not summ.get("stopped") and n != int(cfg.run.rounds):
+    if summ is None and rd.summary_path.exists():
+        rep.problems.append(f"{rd.summary_path}: not a readable summary (damaged?)")
+    elif summ is not None and not summ.get("stopped") and n != int(cfg.run.rounds):
         rep.problems.append(f"summary says finished, but {n} of {cfg.run.rounds} rounds have rows")
     rep.facts["experience_log"] = bool(cfg.replay.log_experience)
     if cfg.replay.log_experience:
