@@ -35,7 +35,7 @@ from fedhub.actors.messages import (
     RoundPlan,
     UpdateRequest,
 )
-from fedhub.config import Config, section_of
+from fedhub.config import Config, section_of, study_digest
 from fedhub.journal import rundir
 from fedhub.protocol import rules
 from fedhub.protocol.rules import shares
@@ -108,8 +108,9 @@ class ClusterHead:
                                       eps=r.eps, insert_priority=r.insert_priority)
 
         store_dir = rundir.replay_dir(run_dir, self.cluster) if run_dir else None
-        self.store = experience.ExperienceStore(make_buffer, store_dir, fsync=r.log_fsync,
-                                                log=r.log_experience)
+        self.store = experience.ExperienceStore(
+            make_buffer, store_dir, fsync=r.log_fsync, log=r.log_experience,
+            identity=experience.store_identity(study_digest(self.cfg), self.cluster))
         info = self.store.open()
         if info.get("last_round", -1) >= 0 or info.get("pending") is not None:
             with contextlib.suppress(RuntimeError):  # no runtime system: a bare object (tests)

@@ -25,7 +25,7 @@ import numpy as np
 from fedhub.actors.cluster_head import aggregator
 from fedhub.actors.evaluation import TestEvaluation
 from fedhub.actors.messages import ClusterRound, Diagnosis, RoundPlan, RoundResult
-from fedhub.config import Config, section_of
+from fedhub.config import Config, section_of, study_digest
 from fedhub.journal import rundir
 from fedhub.protocol import rules
 from fedhub.protocol.energy import EnergyTotals
@@ -72,8 +72,10 @@ class GlobalServer:
         # This incarnation's fencing token: cluster heads refuse calls from an older one. Wall
         # clock nanoseconds, so a later incarnation (a restart, a resume) always has a larger one.
         self.epoch = time.time_ns()
+        # What made this run's state: a folder of another config is not restored (the digest).
+        self.config_digest = study_digest(self.cfg)
         if run_dir is not None:
-            src = rundir.newest_global(run_dir)
+            src = rundir.newest_global(run_dir, self.config_digest)
             if src is not None:
                 self._restore(str(src))
                 self.restored_from = str(src)
@@ -235,7 +237,8 @@ class GlobalServer:
     def state_dict(self) -> dict:
         """The server's state besides θ and the target, as JSON-ready data."""
         sched = self.scheduler.state_dict()
-        return {"completed": self.completed, **self.testing.state_dict(),
+        return {"completed": self.completed, "config_digest": self.config_digest,
+                **self.testing.state_dict(),
                 **self.energy.state_dict(), "prev_heads": self.prev_heads,
                 "scheduler": {**sched, "cluster_heads": np.asarray(sched["cluster_heads"]).tolist()},
                 "last_result": self.last_result}

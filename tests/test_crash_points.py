@@ -200,9 +200,37 @@ def _summary_garbage(d):
     return "not a readable summary"
 
 
+def _config_seed_edited(d):
+    p = d / rundir.CONFIG
+    p.write_text(p.read_text().replace("seed: 7", "seed: 6", 1))  # one bit: '7' -> '6'
+    return "made with another config"
+
+
+def _snapshot_under_another_round(d):
+    snaps = sorted(rundir.replay_dir(d, 0).glob("snapshot-*"))
+    old, new = snaps[0], snaps[-1]
+    import shutil
+
+    shutil.rmtree(new)
+    old.rename(new)  # the round-2 snapshot under the newest round's name
+    return "its manifest says round"
+
+
+def _snapshot_of_another_cluster(d):
+    import json as _json
+
+    snap = sorted(rundir.replay_dir(d, 0).glob("snapshot-*"))[-1]
+    man = snap / rundir.MANIFEST
+    data = _json.loads(man.read_text())
+    data["cluster"] = 1  # e.g. copied over from replay/c1
+    man.write_text(_json.dumps(data))
+    return "made by another run or cluster"
+
+
 @pytest.mark.parametrize("damage", [_damage_state, _damage_snapshot, _damage_header,
                                     _log_a_round_twice, _no_state_left, _old_log_format,
-                                    _row_field_renamed, _summary_garbage],
+                                    _row_field_renamed, _summary_garbage, _config_seed_edited,
+                                    _snapshot_under_another_round, _snapshot_of_another_cluster],
                          ids=lambda f: f.__name__.strip("_"))
 def test_verify_says_broken_and_names_each_kind_of_damage(finished_run, tmp_path, damage):
     # Prepare
@@ -213,6 +241,32 @@ def test_verify_says_broken_and_names_each_kind_of_damage(finished_run, tmp_path
     rep = verify.verify(d)
     # Assert
     assert not rep.ok and any(what in p for p in rep.problems), (what, rep.problems)
+
+
+def test_a_config_edited_under_its_state_is_refused_before_any_actor_starts(finished_run, tmp_path):
+    # Prepare: config.yaml no longer the one the state was made with (one flipped bit)
+    src, cfg = finished_run
+    d = _copy(src, tmp_path / "run")
+    _config_seed_edited(d)
+    edited = config.load(d / rundir.CONFIG)
+    # Execute / Assert: the resume names the mismatch instead of failing in the server
+    with pytest.raises(driver.RunError, match="made with another config"):
+        driver.train(edited.model_copy(update={"run": edited.run.model_copy(
+            update={"rounds": 6})}), d, resume=True)
+
+
+def test_a_snapshot_that_is_not_the_clusters_is_skipped_on_rebuild(finished_run, tmp_path):
+    # Prepare: the newest snapshot of cluster 0 replaced by its round-2 one (under the newer
+    # name): loaded, it would silently drop the rounds since
+    src, cfg = finished_run
+    d = _copy(src, tmp_path / "run")
+    _snapshot_under_another_round(d)
+    store = experience.ExperienceStore(lambda: None, rundir.replay_dir(d, 0), log=False,
+                                       identity=experience.store_identity(
+                                           config.study_digest(cfg), 0))
+    # Execute / Assert
+    assert any("its manifest says round" in p for p in store.snapshot_problems())
+    assert store._load_snapshot(None) is None  # the misnamed one is not loaded
 
 
 def test_the_headline_counts_every_logged_transition_and_every_duplicate(finished_run, tmp_path):

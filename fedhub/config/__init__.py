@@ -36,6 +36,7 @@ from fedhub.config.describe import (
     iter_fields,
     json_schema,
     resume_changes,
+    study_digest,
     to_dict,
 )
 from fedhub.config.files import (
@@ -115,5 +116,6 @@ __all__ = [
     "resume_changes",
     "RESUME_MAY_CHANGE",
     "section_of",
+    "study_digest",
     "to_dict",
 ]

@@ -213,6 +213,10 @@ RESUME_MAY_CHANGE = ("run.name", "run.rounds", "run.checkpoint_every", "run.runs
                      "runtime.", "logging.", "placement.")
 
 
+def _may_change(key: str) -> bool:
+    return any(key == p or (p.endswith(".") and key.startswith(p)) for p in RESUME_MAY_CHANGE)
+
+
 def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
     if not isinstance(data, dict):
         return {prefix[:-1]: data}
@@ -227,10 +231,18 @@ def resume_changes(saved: Config, new: Config) -> list[str]:
     one "path: saved -> new" each."""
     a, b = _flat(to_dict(saved)), _flat(to_dict(new))
 
-    def may(key: str) -> bool:
-        return any(key == p or (p.endswith(".") and key.startswith(p)) for p in RESUME_MAY_CHANGE)
-
     missing = object()
     return [f"{key}: {a.get(key, '(unset)')!r} -> {b.get(key, '(unset)')!r}"
             for key in sorted(a.keys() | b.keys())
-            if a.get(key, missing) != b.get(key, missing) and not may(key)]
+            if a.get(key, missing) != b.get(key, missing) and not _may_change(key)]
+
+
+def study_digest(cfg: Config) -> str:
+    """A short fingerprint of what made a run's state: every field a resume may not change
+    (`RESUME_MAY_CHANGE`). Stored with the server's state and the cluster heads' snapshots,
+    so a state or a snapshot from another run (or under an edited config.yaml) is told apart."""
+    import hashlib
+    import json
+
+    flat = {k: v for k, v in _flat(to_dict(cfg)).items() if not _may_change(k)}
+    return hashlib.sha256(json.dumps(flat, sort_keys=True, default=str).encode()).hexdigest()[:16]

@@ -126,7 +126,7 @@ def resume_point(cfg: config_mod.Config, run_dir: str | os.PathLike) -> dict:
                        f"state was made with the run's own config; a resume may change only "
                        f"{may} (start a new run for the rest)")
     try:
-        return rundir.resume_check(run_dir, cfg.run.rounds)
+        return rundir.resume_check(run_dir, cfg.run.rounds, config_mod.study_digest(cfg))
     except rundir.RunDirError as exc:
         raise RunError(str(exc)) from None
 

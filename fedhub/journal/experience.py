@@ -39,6 +39,7 @@ episode) identify a transition; `fedhub verify` checks that no id is logged twic
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -116,6 +117,49 @@ def load_round(directory: str | os.PathLike, t: int) -> dict[str, np.ndarray]:
     raise KeyError(f"round {t} is not in the experience log of {directory}")
 
 
+def store_identity(config_digest: str, cluster: int) -> dict:
+    """What a cluster's snapshots carry to be told apart: the run's config digest
+    (`fedhub.config.study_digest`) and the cluster (the cluster head and `fedhub verify` agree
+    through this)."""
+    return {"config_digest": str(config_digest), "cluster": int(cluster)}
+
+
+def snapshots_in(directory: Path) -> list[tuple[int, Path]]:
+    """The snapshot folders of a cluster's directory with their rounds (from their names), oldest
+    first."""
+    out = []
+    for p in Path(directory).glob(rundir.SNAPSHOT_GLOB):
+        try:
+            out.append((int(p.name.split("-")[1].split(".")[0]), p))
+        except (IndexError, ValueError):
+            continue
+    return sorted(out)
+
+
+def _not_ours(rnd: int, path: Path, identity: dict) -> list[str]:
+    """Why a complete snapshot is not round `rnd` of the buffer `identity` names: its manifest
+    says another round, or another identity (config digest, cluster)."""
+    try:
+        man = json.loads((path / generations.MANIFEST).read_text())
+    except (OSError, ValueError):
+        return ["its manifest cannot be read"]
+    out = []
+    if man.get("round", rnd) != rnd:
+        out.append(f"its manifest says round {man.get('round')!r}, its name round {rnd}")
+    for key, mine in identity.items():
+        if key in man and man[key] != mine:
+            out.append(f"made by another run or cluster ({key} {man[key]!r}, this one {mine!r})")
+    return out
+
+
+def snapshot_problems(directory: Path, identity: dict | None = None) -> list[tuple[Path, str]]:
+    """Every snapshot of `directory` that does not match its manifest, or (`identity`: e.g. the
+    run's config digest and the cluster) is not this buffer's: (folder, problem) pairs. The
+    store skips such a snapshot on load; `fedhub verify` reports it."""
+    return [(p, m) for r, p in snapshots_in(directory) if p.is_dir()
+            for m in generations.check_manifest(p) or _not_ours(r, p, identity or {})]
+
+
 class ExperienceStore:
     """The buffer (from `make_buffer()`) and its log in `directory` (None: nothing on disk).
 
@@ -124,8 +168,11 @@ class ExperienceStore:
     """
 
     def __init__(self, make_buffer: Callable[[], object], directory: str | os.PathLike | None,
-                 fsync: bool = True, log: bool = True):
+                 fsync: bool = True, log: bool = True, identity: dict | None = None):
         self.make_buffer = make_buffer
+        # Written into every snapshot's manifest and checked on load (e.g. the run's config
+        # digest and the cluster): a snapshot of another run or cluster is not this buffer's.
+        self.identity = dict(identity or {})
         self.buffer = make_buffer()
         self.dir = Path(directory) if directory is not None else None
         self.log = bool(log) and self.dir is not None
@@ -225,18 +272,11 @@ class ExperienceStore:
         return remap
 
     def _snapshots(self) -> list[tuple[int, Path]]:
-        out = []
-        for p in self.dir.glob(rundir.SNAPSHOT_GLOB):
-            try:
-                out.append((int(p.name.split("-")[1].split(".")[0]), p))
-            except (IndexError, ValueError):
-                continue
-        return sorted(out)
+        return snapshots_in(self.dir)
 
     def snapshot_problems(self) -> list[str]:
-        """Snapshots that do not match their manifest (verify, messages)."""
-        return [f"{p}: {m}" for _r, p in self._snapshots() if p.is_dir()
-                for m in generations.check_manifest(p)]
+        """Snapshots that do not match their manifest, or are not this buffer's (messages)."""
+        return [f"{p}: {m}" for p, m in snapshot_problems(self.dir, self.identity)]
 
     def _load_snapshot(self, upto: int | None) -> int | None:
         """Load the newest complete snapshot of a round <= upto (None: any) into a fresh buffer;
@@ -245,7 +285,7 @@ class ExperienceStore:
         for rnd, path in reversed(self._snapshots()):
             if (upto is not None and rnd > upto) or not path.is_dir():
                 continue
-            if generations.check_manifest(path):
+            if generations.check_manifest(path) or _not_ours(rnd, path, self.identity):
                 continue
             try:
                 with np.load(path / SNAPSHOT_NPZ, allow_pickle=False) as z:
@@ -348,7 +388,7 @@ class ExperienceStore:
             np.savez(f, **state)
         path = generations.commit_dir(self.dir / rundir.snapshot_name(self.last_round),
                                       {SNAPSHOT_NPZ: write}, thing="snapshot",
-                                      extra={"round": self.last_round})
+                                      extra={"round": self.last_round, **self.identity})
         for _, old in self._snapshots()[:-SNAPSHOTS_KEPT]:
             generations.remove(old)
         generations.crash_point("snapshot/prune")

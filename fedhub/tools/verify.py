@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fedhub.journal import explog, rundir
+from fedhub.journal import experience, explog, rundir
 
 __all__ = ["Report", "verify"]
 
@@ -122,8 +122,8 @@ def _check_rows(rep: Report, rows: list[dict], n_clusters: int, budget: int) -> 
 
 
 def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
-               ucr_rows: dict) -> dict:
-    """One cluster's log against the rows; returns its counts."""
+               ucr_rows: dict, digest: str) -> dict:
+    """One cluster's log (and snapshots, of run `digest`) against the rows; returns its counts."""
 
     path = directory / rundir.EXPERIENCE_LOG
     if not path.exists():
@@ -187,9 +187,9 @@ def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
     if lost_rounds:
         rep.problems.append(f"replay/c{c}: the transitions of rounds {lost_rounds[:10]} are lost "
                             f"(damaged records, never logged again)")
-    for p in sorted(directory.glob(rundir.SNAPSHOT_GLOB)):
-        if p.is_dir():
-            rep.problems += [f"replay/c{c}/{p.name}: {m}" for m in rundir.check_manifest(p)]
+    rep.problems += [f"replay/c{c}/{p.name}: {m}"
+                     for p, m in experience.snapshot_problems(
+                         directory, experience.store_identity(digest, c))]
     return {"transitions": ids_total, "unique_ids": len(ids), "damaged_records": len(damage),
             "torn_tail_bytes": 0 if torn is None else size - torn}
 
@@ -222,7 +222,8 @@ def verify(run_dir: str | os.PathLike) -> Report:
     if cfg.replay.log_experience:
         logs = {}
         for c in range(n_clusters):
-            logs[c] = _check_log(rep, c, rd.replay_dir(c), n, budget, ucr_rows)
+            logs[c] = _check_log(rep, c, rd.replay_dir(c), n, budget, ucr_rows,
+                                 config_mod.study_digest(cfg))
         rep.facts["transitions"] = sum(x.get("transitions", 0) for x in logs.values())
         rep.facts["transitions_unique"] = sum(x.get("unique_ids", 0) for x in logs.values())
         rep.facts["transitions_duplicated"] = rep.facts["transitions"] - rep.facts["transitions_unique"]
@@ -236,13 +237,13 @@ def verify(run_dir: str | os.PathLike) -> Report:
     ck = []
     for cdir in rd.checkpoints():
         ck.append(cdir.name)
-    for gdir in rundir.global_folders(d):
-        for p in rundir.check_manifest(gdir):
-            rep.problems.append(f"{gdir.relative_to(d)}: {p}")
+    digest = config_mod.study_digest(cfg)
+    for problem in rundir.damaged_globals(d, digest):  # incomplete, or made with another config
+        rep.problems.append(problem.replace(f"{d}/", "", 1))
     rep.facts["checkpoints"] = ck
     rep.facts["state_generations"] = [p.name for _s, p in rundir.state_series(d).generations()]
     try:
-        point = rundir.resume_check(d, int(cfg.run.rounds))
+        point = rundir.resume_check(d, int(cfg.run.rounds), digest)
         rep.facts["resumes_from"] = (None if point["source"] is None
                                      else str(Path(point["source"]).relative_to(d)))
     except rundir.RunDirError as exc:

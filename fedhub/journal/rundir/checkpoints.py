@@ -13,6 +13,7 @@ from fedhub.journal import generations
 from fedhub.journal.rundir.files import atomic_write_json, dumps, read_json
 from fedhub.journal.rundir.rows import (
     CHECKPOINTS,
+    CONFIG,
     DRIVER,
     GLOBAL_NPZ,
     GLOBAL_STATE,
@@ -163,23 +164,43 @@ def global_folders(run_dir: PathLike) -> list[Path]:
             *list_checkpoints(run_dir)]
 
 
-def newest_global(run_dir: PathLike) -> Path | None:
+def _foreign(d: Path, digest: str | None) -> str | None:
+    """Why a complete global-model folder is not this run's (its server state names another
+    config digest, `fedhub.config.study_digest`), or None. A folder without one (written before
+    digests were kept) is taken as the run's."""
+    if digest is None:
+        return None
+    state = read_json(d / GLOBAL_STATE)
+    theirs = state.get("config_digest") if isinstance(state, dict) else None
+    if theirs is None or theirs == digest:
+        return None
+    return (f"made with another config (digest {theirs}; the run's {CONFIG} gives {digest}): "
+            f"copied from another run, or {CONFIG} was edited")
+
+
+def newest_global(run_dir: PathLike, digest: str | None = None) -> Path | None:
     """Where a (re)started global server continues from: the complete folder, of the per-round
-    commits in `state/` and the checkpoints, that holds the latest round (None: nothing)."""
+    commits in `state/` and the checkpoints, that holds the latest round (None: nothing);
+    with `digest` (the run's `study_digest`), only a folder made with that config."""
     best: tuple[int, Path] | None = None
     for d in global_folders(run_dir):
         r = global_round(d) if d.is_dir() else None
-        if r is not None and (best is None or r > best[0]):
+        if r is not None and (best is None or r > best[0]) and _foreign(d, digest) is None:
             best = (r, d)
     return None if best is None else best[1]
 
 
-def damaged_globals(run_dir: PathLike) -> list[str]:
-    """Problems of every global-model folder of a run that is not complete (for error messages)."""
+def damaged_globals(run_dir: PathLike, digest: str | None = None) -> list[str]:
+    """Problems of every global-model folder of a run that is not complete, or (with `digest`)
+    not made with the run's config (for error messages and `fedhub verify`)."""
     out = []
     for d in global_folders(run_dir):
         if d.is_dir():
-            out += [f"{d}: {p}" for p in check_manifest(d)]
+            problems = check_manifest(d)
+            out += [f"{d}: {p}" for p in problems]
+            why = None if problems else _foreign(d, digest)
+            if why:
+                out.append(f"{d}: {why}")
     return out
 
 
@@ -265,19 +286,20 @@ def mark_latest(run_dir: PathLike, d: PathLike, t: int, keep: int) -> None:
 # ---- can this run dir be continued? (the driver's resume and `fedhub verify` ask the same) ----
 
 
-def resume_check(run_dir: PathLike, rounds_total: int) -> dict[str, Any]:
+def resume_check(run_dir: PathLike, rounds_total: int, digest: str | None = None) -> dict[str, Any]:
     """Where a run continues: the newest complete global state (a `state/` generation or a
-    checkpoint) and the rows already written. Raises `RunDirError` naming the damaged files when
-    the run dir has progress that cannot be continued; `finished` says nothing is left to do."""
+    checkpoint; with `digest`, one made with the run's config) and the rows already written.
+    Raises `RunDirError` naming the damaged files when the run dir has progress that cannot be
+    continued; `finished` says nothing is left to do."""
     from fedhub.journal.rundir.files import last_row
     from fedhub.journal.rundir.rows import METRICS
 
     run_dir = Path(run_dir)
-    src = newest_global(run_dir)
+    src = newest_global(run_dir, digest)
     completed = global_round(src) if src is not None else -1
     last = last_row(run_dir / METRICS, "global")
     rows_done = int(last["round"]) if last else -1
-    damaged = damaged_globals(run_dir)
+    damaged = damaged_globals(run_dir, digest)
     if src is None and (rows_done >= 0 or damaged):
         why = damaged or ["no global state was ever committed"]
         raise RunDirError(f"cannot resume {str(run_dir)!r}: it has {rows_done + 1} rounds of rows "
