@@ -143,6 +143,33 @@ def test_a_damaged_record_mid_log_is_named_contained_and_the_resume_finishes(fin
     assert after.facts["rounds"] == 6 and after.facts["damaged_records"] == 1
 
 
+@pytest.mark.parametrize("where", ["last commit header", "file magic"])
+def test_a_damaged_last_commit_or_file_magic_is_named_and_the_resume_finishes(finished_run, tmp_path,
+                                                                              where):
+    # Prepare: the header of cluster 0's last commit (a round the server completed) flipped, or
+    # a byte of its log's file magic
+    src, cfg = finished_run
+    d = _copy(src, tmp_path / "run")
+    if where == "file magic":
+        _flip(_log(d), 3)
+        msg = "the file magic is damaged"
+    else:
+        recs, _dmg, _torn = explog.read_log(_log(d))
+        last = max((r for r in recs if r.kind == explog.COMMITTED), key=lambda r: r.round)
+        _flip(_log(d), last.offset + 29)
+        msg = f"round {last.round} (committed record), its header is damaged"
+    # Execute
+    before = verify.verify(d)
+    cfg6 = config.load(SMOKE, [*crashpoints.DEFAULT_OVERRIDES, "runtime.mode=local", "run.rounds=6"])
+    summary = driver.train(cfg6, d, resume=True)
+    after = verify.verify(d)
+    # Assert: named before and after, and the resume trained on (no round refused, none lost)
+    assert not before.ok and any(msg in p for p in before.problems), before.problems
+    assert summary["rounds"] == 6
+    assert [p for p in after.problems if msg not in p] == []
+    assert after.facts["transitions_lost"] == 0 and after.facts["transitions_duplicated"] == 0
+
+
 # ---- verify's negative controls ---------------------------------------------------------------
 
 
@@ -162,7 +189,7 @@ def _damage_header(d):
     recs, _dm, _t = explog.read_log(_log(d))
     r = next(r for r in recs if r.kind == explog.COMMITTED and r.round == 2)
     _flip(_log(d), r.offset + 8)  # the round field: the old format dropped such a round silently
-    return f"damaged record at byte {r.offset}, round unknown"
+    return f"damaged record at byte {r.offset}, round 2 (committed record), its header is damaged"
 
 
 def _log_a_round_twice(d):

@@ -90,11 +90,66 @@ def test_a_flipped_header_byte_is_damage_and_the_reader_resyncs(tmp_path, field_
     p.write_bytes(bytes(data))
     # Execute
     kept, damage, torn = explog.read_log(p)
-    # Assert: that one record is named damaged (offset; round unknown: its header is what broke),
-    # and every other record, before and after it, is read
+    # Assert: that one record is named damaged (offset; its round and kind from the records
+    # around it, its header being what broke), and every other record, before and after it, is read
     assert [(r.kind, r.round) for r in kept] == [(1, 0), (2, 0), (2, 1), (1, 2), (2, 2)]
-    assert len(damage) == 1 and damage[0].offset == recs[2].offset and damage[0].round is None
+    assert len(damage) == 1 and damage[0].offset == recs[2].offset
+    assert (damage[0].kind, damage[0].round) == (explog.COLLECTED, 1)
+    assert "round 1 (collected record), its header is damaged" in str(damage[0])
     assert damage[0].end == recs[3].offset and torn is None
+
+
+@pytest.mark.parametrize("which", range(6))
+def test_a_record_whose_header_is_damaged_is_named_by_the_records_around_it(tmp_path, which):
+    # Prepare: the header CRC of one record flipped, first and last included (a damaged last
+    # commit must still say which round it committed: the run's resume depends on it)
+    p = tmp_path / "h.log"
+    _write(p, rounds=3)
+    recs = list(explog.read_records(p))
+    data = bytearray(p.read_bytes())
+    data[recs[which].offset + 28] ^= 0x01
+    p.write_bytes(bytes(data))
+    # Execute
+    _kept, damage, _torn = explog.read_log(p)
+    # Assert
+    assert [(d.kind, d.round) for d in damage] == [(recs[which].kind, recs[which].round)]
+
+
+def test_two_damaged_headers_in_a_row_stay_unnamed(tmp_path):
+    # Negative control: one span over two records leaves two answers, so none is guessed
+    p = tmp_path / "h.log"
+    _write(p, rounds=3)
+    recs = list(explog.read_records(p))
+    data = bytearray(p.read_bytes())
+    for r in recs[2:4]:
+        data[r.offset + 28] ^= 0x01
+    p.write_bytes(bytes(data))
+    _kept, damage, _torn = explog.read_log(p)
+    assert len(damage) == 1 and damage[0].round is None and damage[0].end == recs[4].offset
+
+
+def test_a_damaged_file_magic_is_named_and_every_record_kept(tmp_path):
+    # Prepare: one byte of the magic flipped
+    p = tmp_path / "m.log"
+    _write(p, rounds=2)
+    data = bytearray(p.read_bytes())
+    data[3] ^= 0x01
+    p.write_bytes(bytes(data))
+    # Execute
+    kept, damage, _torn = explog.read_log(p)
+    with explog.ExperienceLog(p, fsync=False) as log:
+        log.append(explog.COLLECTED, 2, _rows(2, 2))
+    # Assert: named, not a foreign file; nothing lost; the log still takes appends
+    assert len(kept) == 4 and len(damage) == 1 and damage[0].offset == 0
+    assert "the file magic is damaged" in str(damage[0]) and "m.log" in str(damage[0])
+    assert [r.round for r in explog.read_records(p)] == [0, 0, 1, 1, 2]
+
+
+def test_a_bad_magic_without_a_record_after_it_is_not_a_log(tmp_path):
+    p = tmp_path / "bad.log"
+    p.write_bytes(b"NOTALOG!" + bytes(64))
+    with pytest.raises(explog.LogFormatError, match="bad file magic"):
+        list(explog.read_records(p))
 
 
 def test_a_log_of_the_old_format_is_a_clear_error(tmp_path):

@@ -90,10 +90,17 @@ class Damage:
     reason: str
     round: int | None = None
     kind: int | None = None
+    note: str = ""  # e.g. how round and kind were known without the header
 
     def __str__(self) -> str:
-        what = (f"round {self.round} ({KIND_NAMES.get(self.kind, self.kind)} record)"
-                if self.round is not None else "round unknown (its header is damaged)")
+        if self.offset == 0:  # records start after the magic: only the magic is at byte 0
+            return (f"{self.path}: the file magic is damaged (bytes 0-{self.end - 1}): "
+                    f"{self.reason}; the records after it are kept")
+        if self.round is not None:
+            what = f"round {self.round} ({KIND_NAMES.get(self.kind, self.kind)} record)"
+            what += f", {self.note}" if self.note else ""
+        else:
+            what = self.note or "round unknown (its header is damaged)"
         return (f"{self.path}: damaged record at byte {self.offset}, {what}: {self.reason}; "
                 f"{self.end - self.offset} bytes skipped, the records after it are kept")
 
@@ -175,7 +182,12 @@ def _items(path: Path) -> Iterator[tuple]:
                     f"header checksums); this version reads format 2: finish that run with the "
                     f"version that started it, or start a new run")
             if head != MAGIC:
-                raise LogFormatError(f"{path}: not an experience log (bad file magic)")
+                # A damaged magic in front of records that hold is damage, not another file: the
+                # first record's header (with its own CRC) must follow at once.
+                if size < len(MAGIC) + _HEADER.size or _parse_header(buf, len(MAGIC)) is None:
+                    raise LogFormatError(f"{path}: not an experience log (bad file magic)")
+                yield ("damage", Damage(str(path), 0, len(MAGIC),
+                                        f"{bytes(head)!r} where {MAGIC!r} belongs"))
             off = len(MAGIC)
             while off < size:
                 if off + _HEADER.size > size:
@@ -232,13 +244,17 @@ def read_log(path: str | os.PathLike, kinds: tuple[int, ...] | None = None
     torn = None
     if not path.exists():
         return recs, damage, torn
+    marks: list[tuple[int, int, int]] = []  # (offset, kind, round) of every intact record
     for item in _items(path):
         if item[0] == "torn":
             torn = item[1]
         elif item[0] == "damage":
             damage.append(item[1])
-        elif kinds is None or item[2] in kinds:
+        else:
             _t, off, kind, rnd, payload, _end = item
+            marks.append((off, kind, rnd))
+            if kinds is not None and kind not in kinds:
+                continue
             try:
                 arrays = _decode(payload)
             except Exception as exc:  # the CRC held but the archive does not load: damage too
@@ -246,7 +262,30 @@ def read_log(path: str | os.PathLike, kinds: tuple[int, ...] | None = None
                                      rnd, kind))
                 continue
             recs.append(Record(kind, rnd, arrays, off))
-    return recs, damage, torn
+    return recs, [_attribute(d, marks) for d in damage], torn
+
+
+def _attribute(d: Damage, marks: list[tuple[int, int, int]]) -> Damage:
+    """A record whose header is damaged, named by the records around it where they leave one
+    answer: a log is written in the order collected(t), committed(t), collected(t + 1), ... so
+    the record after collected(t) is committed(t) and the one before committed(t) collected(t).
+    (A damaged last commit is then known as the commit it is, and the round counts as done.)"""
+    if d.round is not None or d.offset < len(MAGIC):
+        return d
+    prev = next((m for m in reversed(marks) if m[0] < d.offset), None)
+    nxt = next((m for m in marks if m[0] >= d.end), None)
+    after_prev = None if prev is None else (
+        (COMMITTED, prev[2]) if prev[1] == COLLECTED else (COLLECTED, prev[2] + 1))
+    before_nxt = None if nxt is None else (
+        (COLLECTED, nxt[2]) if nxt[1] == COMMITTED else (COMMITTED, nxt[2] - 1))
+    guess = {g for g in (after_prev, before_nxt) if g is not None}
+    if len(guess) != 1:
+        return d
+    kind, rnd = guess.pop()
+    if rnd < 0:
+        return d
+    return Damage(d.path, d.offset, d.end, d.reason, rnd, kind,
+                  note="its header is damaged; round and kind from the records around it")
 
 
 def read_records(path: str | os.PathLike, kinds: tuple[int, ...] | None = None,

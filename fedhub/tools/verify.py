@@ -160,9 +160,10 @@ def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
         rep.problems.append(f"replay/c{c}: rounds {twice[:10]} logged more than once")
     if dup_ids:
         rep.problems.append(f"replay/c{c}: {dup_ids} transitions logged twice (same episode_id, slot, t)")
+    named = {(d.kind, d.round) for d in damage if d.round is not None}  # problems above already
     for t in range(n_rounds):
         for kind in (explog.COLLECTED, explog.COMMITTED):
-            if (kind, t) not in seen:
+            if (kind, t) not in seen and (kind, t) not in named:
                 rep.problems.append(f"replay/c{c}: round {t} has no {explog.KIND_NAMES[kind]} record")
     ucr_bad = []
     for r in records:
