@@ -358,6 +358,9 @@ def test_findings_are_tested_at_a_k_the_grid_does_not_vary(tmp_path, trial_confi
     for key in [("per_chem", "pd_chem"), ("per_fire", "sd_fire"), ("ucr_b", "pd_chem")]:
         assert verdicts[key]["verdict"] == report.REPRODUCED, verdicts.get(key)
     assert verdicts[("per_chem", "pd_chem")]["n"] == 9  # 3 b x 3 seeds, paired
+    # b's UCR cut is there, but "K 8→64 by less" has one K: half a claim does not reproduce it
+    cut = verdicts[("ucr_b_cut", "pd_chem")]
+    assert cut["verdict"] == report.INCONCLUSIVE and "K's cut not measured" in cut["measured"], cut
     # What a single K cannot show is said, not tested
     assert {"ucr_k", "energy_k", "b_success"} <= {f["id"] for f in untested}
     if legacy:  # a trial whose config this version cannot read: that row only goes without K

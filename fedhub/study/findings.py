@@ -203,6 +203,10 @@ def _check_b_cuts_ucr(rows, env):
             verdict = stats.INCONCLUSIVE  # b's cut is not shown to exceed K's
         if dhi is not None and dhi < 0 and power is not None and power >= stats.MIN_POWER:
             verdict = stats.CONTRADICTED
+    else:
+        text += f"; K's cut not measured (one K: {ks[0]})"
+        if verdict == stats.REPRODUCED:
+            verdict = stats.INCONCLUSIVE  # the claim's second half is untested
     return _result("bootstrap over seeds, one-sided against 60 %", len(lay), cut_b, lo, hi, p,
                    power, verdict, text)
 
@@ -327,18 +331,26 @@ def _check_b_moves_success(rows, env):
     # At the paper's smallest effect (b moves SR by 10 points over the range, K by nothing).
     p_d = stats.power_z(0.10 / span_b, _boot_se(d_draws))
     p_e = stats.power_z(0.10, _boot_se(e_draws))
-    power = min(p_d, p_e) if p_d is not None and p_e is not None else None
     v_d = stats.verdict(dlo, dhi, null=0.0, region=(0.0, math.inf), side=+1, power=p_d,
                         effect=d)
     v_e = stats.verdict(elo, ehi, null=0.0, region=(0.10, 0.18), side=+1, power=p_e,
                         effect=e_b)
-    verdict = (stats.CONTRADICTED if stats.CONTRADICTED in (v_d, v_e) else
-               stats.REPRODUCED if v_d == v_e == stats.REPRODUCED else stats.INCONCLUSIVE)
+    # Both halves must hold to reproduce; either half contradicted (by its own test, at its own
+    # power) contradicts the claim, and the power shown is then that half's.
+    parts = {"b's effect": (v_e, p_e), "b beyond K": (v_d, p_d)}
+    against = [name for name, (v, _p) in parts.items() if v == stats.CONTRADICTED]
+    if against:
+        verdict, power = stats.CONTRADICTED, parts[against[0]][1]
+    else:
+        verdict = stats.REPRODUCED if v_d == v_e == stats.REPRODUCED else stats.INCONCLUSIVE
+        power = min(p_d, p_e) if p_d is not None and p_e is not None else None
     p = stats.t_p(d, se_d, fit["df"])
     text = (f"SR per doubling: b {100 * bb:+.2f} points, K {100 * bk:+.2f}; |b| − |K| = "
-            f"{100 * d:+.2f} (95 % CI {fmt_ci(dlo, dhi, '+.2%')}, p = {fmt(p, '.2g')}); "
-            f"b {bs[0]}→{bs[-1]} moves SR by {100 * e_b:.1f} points (95 % CI "
-            f"{fmt_ci(elo, ehi, '.1%')}; the paper: 10–18)")
+            f"{100 * d:+.2f} (95 % CI {fmt_ci(dlo, dhi, '+.2%')}, p = {fmt(p, '.2g')}, power "
+            f"{fmt(p_d, '.2f')}); b {bs[0]}→{bs[-1]} moves SR by {100 * e_b:.1f} points (95 % CI "
+            f"{fmt_ci(elo, ehi, '.1%')}; the paper: 10–18; power {fmt(p_e, '.2f')})")
+    if against:
+        text += f"; contradicted by {' and '.join(against)}"
     return _result("OLS SR ~ log2 b + log2 K, seeds as replicates; Wald test of |β_b| − |β_K|",
                    len(lay), d, dlo, dhi, p, power, verdict, text,
                    effect_b=e_b, effect_b_lo=elo, effect_b_hi=ehi)
