@@ -165,3 +165,18 @@ def test_a_missing_file_is_named(name, capsys, tmp_path, monkeypatch):
     assert rc == 2, err
     assert "no-such-dir" in err or NOPE in err
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+@pytest.mark.parametrize("name", ["report", "advise"])
+@pytest.mark.parametrize("lines", [[], ['{"trial": "a", "status": "failed"}']], ids=["empty", "failed"])
+def test_a_sweep_without_a_finished_trial_is_said_not_reported(name, lines, capsys, tmp_path):
+    # Prepare: a sweep dir whose table holds no finished trial
+    (tmp_path / "sw").mkdir()
+    (tmp_path / "sw" / "results.jsonl").write_text("".join(f"{x}\n" for x in lines))
+    # Execute
+    rc = cli.main([name, str(tmp_path / "sw"), "--out", str(tmp_path / "out")])
+    # Assert: exit 1 with what the table holds, and nothing written
+    err = capsys.readouterr().err
+    assert rc == 1 and "no finished trial" in err, err
+    assert ("1 failed" if lines else "no trials") in err
+    assert not (tmp_path / "out").exists()

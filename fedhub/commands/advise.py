@@ -17,12 +17,12 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
+    from fedhub.study.table import unusable
 
-    if not (Path(args.dir) / "results.jsonl").is_file():
-        print(f"fedhub advise: {args.dir} has no results.jsonl (run `fedhub sweep` first)",
-              file=sys.stderr)
-        return 2
+    why = unusable(args.dir)
+    if why is not None:
+        print(f"fedhub advise: {why[1]}", file=sys.stderr)
+        return why[0]
     if args.target is not None and not 0.0 <= args.target <= 1.0:
         print(f"fedhub advise: --target is a success rate in [0, 1], got {args.target}",
               file=sys.stderr)

@@ -16,10 +16,12 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    if not (Path(args.dir) / "results.jsonl").is_file():
-        print(f"fedhub report: {args.dir} has no results.jsonl (run `fedhub sweep` first)",
-              file=sys.stderr)
-        return 2
+    from fedhub.study.table import unusable
+
+    why = unusable(args.dir)
+    if why is not None:
+        print(f"fedhub report: {why[1]}", file=sys.stderr)
+        return why[0]
     from fedhub.study.report import build_report
 
     res = build_report(args.dir, args.out)

@@ -14,6 +14,29 @@ from fedhub.study.results import DESIGN, design
 K_KEY, B_KEY, KIND_KEY = DESIGN
 
 
+def unusable(sweep_dir: str | Path) -> tuple[int, str] | None:
+    """Why `fedhub report`/`advise` cannot read this sweep dir, as (exit code, message), or None:
+    no `results.jsonl` (2: not a sweep dir), or no finished trial in it (1: nothing to test)."""
+    path = Path(sweep_dir) / "results.jsonl"
+    if not path.is_file():
+        return 2, f"{sweep_dir} has no results.jsonl (run `fedhub sweep` first)"
+    status: dict[str, int] = {}
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line) if line.strip() else None
+        except ValueError:
+            row = {"status": "unreadable"}
+        if isinstance(row, dict):
+            s = str(row.get("status", "ok"))
+            status[s] = status.get(s, 0) + 1
+    if status.get("ok"):
+        return None
+    seen = ", ".join(f"{n} {s}" for s, n in sorted(status.items())) or "no trials"
+    return 1, (f"{sweep_dir}: no finished trial to read ({seen} in {path.name}); a failed "
+               f"trial's error is in trials/<id>/result.json, and `fedhub sweep SPEC --out "
+               f"{sweep_dir}` runs again every trial that did not finish")
+
+
 def load_rows(sweep_dir: str | Path) -> list[dict]:
     """The finished trials' rows of `results.jsonl`. A table written before every row carried
     the DESIGN columns (K, b and replay kind when the grid did not vary them) gets them from each
