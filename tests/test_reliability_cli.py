@@ -89,11 +89,15 @@ def test_chaos_command_kills_a_cluster_head_of_a_live_run(tmp_path, start_up):
     p = start_up("smoke", "--no-tui", "--rounds", "30", "--run-dir", str(d),
                  log=tmp_path / "up.log")
     _wait_for_alive(d, p, "cluster_head")
-    # Execute: one kill from another process
+    # Execute: a name the run does not have (said, nothing injected), then one kill from
+    # another process
+    typo = _fedhub("chaos", str(d), "kill", "cluster-head-c9", timeout=60)
     out = _fedhub("chaos", str(d), "kill", "cluster_head", timeout=60)
     rc = p.wait(180)
     # Assert: the command said what it killed; the fault is an event with its source, and the
     # victim's death and restart follow it; the run finished and is sound
+    assert typo.returncode == 1 and "the run has no actor of that name" in typo.stderr, typo
+    assert "cluster-head-c0" in typo.stderr  # the names it has
     assert out.returncode == 0, out.stderr
     assert "fedhub chaos: kill cluster-head-c" in out.stdout
     assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]

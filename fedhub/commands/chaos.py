@@ -75,9 +75,24 @@ def run(args: argparse.Namespace) -> int:
     inj = chaos.Injector(spec, targets, emit)
     try:
         while not inj.done():
-            if inj.step() is None and not targets():
-                print("fedhub chaos: no live actor matches (is the run alive?)", file=sys.stderr)
-                return 1
+            if inj.step() is None:
+                live = targets()
+                if not live:
+                    print("fedhub chaos: the run has no live actor (is it running?)",
+                          file=sys.stderr)
+                    return 1
+                known = _names(d)
+                if args.every is None or (args.target not in (*chaos.ROLES, "all")
+                                          and args.target not in known):
+                    # Said, not ignored: a name the run does not have, or nothing live to hit
+                    # now (with --every, a named actor in its restart is waited for).
+                    names = ", ".join(sorted(known)[:12]) + (", ..." if len(known) > 12 else "")
+                    what = ("no live actor matches now" if args.target in known
+                            or args.target in (*chaos.ROLES, "all")
+                            else "the run has no actor of that name")
+                    print(f"fedhub chaos: {args.target!r}: {what}; its actors: {names} (or a "
+                          f"role: {', '.join(chaos.ROLES)}, all)", file=sys.stderr)
+                    return 1
             if inj.done() or args.every is None:
                 break
             time.sleep(args.every)
@@ -86,6 +101,17 @@ def run(args: argparse.Namespace) -> int:
     finally:
         events.close()
     return 0
+
+
+def _names(d: Path) -> list[str]:
+    """Every actor name of the run's table, whatever its state."""
+    from fedhub.journal import rundir
+
+    try:
+        rows, _, _ = rundir.read_actors(d)
+    except rundir.RunDirError:
+        return []
+    return [str(r["name"]) for r in rows if r.get("name")]
 
 
 def _byzantine(d: Path, text: str) -> int:
