@@ -264,24 +264,26 @@ class LocalEngine:
                                             self.timeout_s)] = trial
                         on_start(trial)
 
-                submit()
                 broken = False
-                while running:
-                    try:
+                try:  # wherever an interrupt lands (a wait, a result, the progress bar)
+                    submit()
+                    while running:
                         done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-                    except KeyboardInterrupt:
-                        _stop_workers(pool)  # their trials resume from their run dirs
-                        raise
-                    for fut in done:
-                        trial = running.pop(fut)
-                        try:
-                            res = fut.result()
-                        except cf.process.BrokenProcessPool as exc:
-                            res = {"status": "failed", "error": f"worker process died: {exc}"}
-                            broken = True
-                        on_done(trial, res)
-                    if not broken:
-                        submit()
+                        for fut in done:
+                            trial = running.pop(fut)
+                            try:
+                                res = fut.result()
+                            except cf.process.BrokenProcessPool as exc:
+                                res = {"status": "failed", "error": f"worker process died: {exc}"}
+                                broken = True
+                            on_done(trial, res)
+                        if not broken:
+                            submit()
+                except BaseException:
+                    # Not the pool's exit, which waits for every trial in flight: end the
+                    # workers now (their trials resume from their run dirs).
+                    _stop_workers(pool)
+                    raise
                 if not broken:
                     return
 
