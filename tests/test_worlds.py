@@ -169,10 +169,20 @@ def test_gymnasium_slots_fly_their_own_copies_and_reset_at_episode_end():
     assert ends
     i, res = ends[0]
     assert not np.allclose(res.next_obs[i], res.obs[i])
-    # 'auto' without info["is_success"]: termination without truncation counts as success (why
-    # CartPole's configs say success: return>=475).
-    assert res.info["outcome"][i] == Outcome.SUCCESS
+    # 'auto' without info["is_success"]: CartPole's spec has a reward_threshold (475), so a fall
+    # after a few dozen steps is a failure, not the success that termination alone would say.
+    assert res.info["outcome"][i] == Outcome.HAZARD_FAILURE
     assert rows[-1].info["episode_id"].max() >= 4
+
+
+def test_auto_success_takes_the_envs_reward_threshold_and_says_so():
+    # Execute: the rule in force for CartPole (a threshold) and for a spec without one
+    cart = registry.spec("gymnasium:make", CARTPOLE)
+    rule = registry.Success.for_env("auto", type("E", (), {"spec": None})())
+    # Assert
+    assert "reaches 475" in cart.success and "reward_threshold" in cart.success
+    assert rule.threshold is None and rule(True, False, 0.0, {}) is True  # termination, as before
+    assert registry.Success.for_env("terminated", gym.make("CartPole-v1")).threshold is None
 
 
 def test_success_rules_decide_the_outcome():

@@ -47,15 +47,17 @@ def render_world(world: str, params: dict) -> str:
     m = sp.agents_per_instance
     cfg = config.from_dict({
         "run": {"rounds": 100, "checkpoint_every": 25},
-        "env": {"name": world, "params": params, "success": "auto"},
+        "env": {"name": world, "params": params},  # success etc.: the factory's, else auto
         "topology": {"clusters": 2, "uavs_per_cluster": 8 * m, "explorer_uavs": 4 * m,
                      "envs_per_explorer": 4},
         "protocol": {"K": 4, "eval_episodes": 16, "eval_uavs": m},
     })
     head = (f"# A fedhub run config for the third-party world {world} ({sp.kind} adapter: "
             f"obs_dim {sp.obs_dim}, {sp.n_actions} actions, {m} agent(s) per copy).\n"
-            "# Set env.success to what success means in it (docs/worlds.md); check the file with\n"
-            "# `fedhub validate FILE`, run it with `fedhub up FILE`.\n")
+            f"# Success of an agent-episode, as env.success stands (unset: the factory's default,\n"
+            f"# else auto): {sp.success}.\n"
+            "# Set env.success if that is not what success means in it (docs/worlds.md).\n"
+            "# Check the file with `fedhub validate FILE`, run it with `fedhub up FILE`.\n")
     return SCHEMA_LINE + head + config.commented(cfg)
 
 

@@ -68,9 +68,9 @@ class EnvConfig(Section):
     a third-party world: the factory's keyword arguments)"""
     success: str | None = Field(None, json_schema_extra={
         "allowed": "'auto', 'terminated', 'info:KEY', 'return>=X' or null"})
-    """third-party worlds: when an agent-episode succeeds: 'auto' (info is_success, else
-    termination without truncation), 'terminated', 'info:KEY' or 'return>=X'; null: the
-    factory's default, else 'auto'"""
+    """third-party worlds: when an agent-episode succeeds: 'auto' (info is_success, else the
+    Gymnasium env's reward_threshold as a return, else termination without truncation),
+    'terminated', 'info:KEY' or 'return>=X'; null: the factory's default, else 'auto'"""
     kappa: str | None = Field(None, json_schema_extra={
         "allowed": "an import path 'package.module:fn' or null"})
     """import path 'package.module:fn' of κ(columns, stage) -> bool[n] (the key-experience

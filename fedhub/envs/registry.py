@@ -21,6 +21,7 @@ import functools
 import importlib
 import inspect
 import json
+import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -62,9 +63,11 @@ def is_builtin(name: str) -> bool:
 class Success:
     """When a finished agent-episode counts as a success.
 
-    auto: the Gymnasium/SB3 convention `info["is_success"]` when the env reports it, else
-    termination without truncation; terminated: termination without truncation; info:KEY: the
-    final step's `info[KEY]` is truthy; return>=X: the episode's return reached X."""
+    auto: the Gymnasium/SB3 convention `info["is_success"]` when the env reports it, else the
+    episode's return reaching the Gymnasium env's `spec.reward_threshold` (its "solved" level,
+    given as `threshold` by `for_env`) when it has one, else termination without truncation;
+    terminated: termination without truncation; info:KEY: the final step's `info[KEY]` is
+    truthy; return>=X: the episode's return reached X."""
 
     kind: str = "auto"
     key: str | None = None
@@ -81,11 +84,34 @@ class Success:
             return cls("return", threshold=float(m["thr"]))
         return cls(m[1])
 
+    @classmethod
+    def for_env(cls, text: str, env: Any) -> Success:
+        """The rule `text` for `env`: `auto` takes the env's `spec.reward_threshold` if any."""
+        rule = cls.parse(text)
+        thr = getattr(getattr(env, "spec", None), "reward_threshold", None)
+        if rule.kind == "auto" and isinstance(thr, (int, float)) and math.isfinite(thr):
+            return cls("auto", threshold=float(thr))
+        return rule
+
+    def describe(self) -> str:
+        """The rule in words (for `fedhub init --world` and messages)."""
+        if self.kind == "return":
+            return f"the episode return reaches {self.threshold:g}"
+        if self.kind == "info":
+            return f"info[{self.key!r}] is true at the last step"
+        if self.kind == "terminated":
+            return "termination without truncation"
+        then = (f"the episode return reaches {self.threshold:g} (the env's reward_threshold)"
+                if self.threshold is not None else "termination without truncation")
+        return f"info['is_success'] when the env reports it, else {then}"
+
     def __call__(self, terminated: bool, truncated: bool, ret: float, info: dict) -> bool:
         if self.kind == "return":
             return ret >= self.threshold
         if self.kind == "info" or (self.kind == "auto" and "is_success" in info):
             return bool(info.get(self.key or "is_success", False))
+        if self.kind == "auto" and self.threshold is not None:
+            return ret >= self.threshold
         return bool(terminated and not truncated)
 
 
@@ -225,6 +251,7 @@ class Spec:
     n_actions: int
     agents_per_instance: int
     kind: str  # "builtin", "gymnasium" or "pettingzoo"
+    success: str = ""  # the success rule in force, in words (Success.describe)
 
 
 def _key(params: dict, world: dict | None) -> str:
@@ -235,16 +262,17 @@ def _key(params: dict, world: dict | None) -> str:
 def _spec_cached(name: str, key: str) -> Spec:
     params, world = json.loads(key)
     env, fn = build_env(name, params)
-    WorldOptions.from_config(world, fn)
+    opts = WorldOptions.from_config(world, fn)
     try:
         cls = adapter_for(env, name)
         obs_dim, n_actions, m = cls.inspect(env, name)
+        success = Success.for_env(opts.success, env).describe()
     finally:
         try:
             env.close()
         except Exception:  # noqa: BLE001 - closing a probe env must not mask the real answer
             pass
-    return Spec(obs_dim, n_actions, m, cls.kind)
+    return Spec(obs_dim, n_actions, m, cls.kind, success)
 
 
 def spec(name: str, params: dict | None = None, world: dict | None = None) -> Spec:

@@ -85,7 +85,7 @@ class AdapterVec:
         self.n_envs, self.n_uavs = int(n_envs), int(n_uavs)
         self.n_agents = self.n_envs * self.n_uavs
         self.auto_reset = auto_reset
-        self.success = Success.parse(opts.success)
+        self.success = Success.for_env(opts.success, first_env)
         self.energy_per_step_j = float(opts.energy_per_step_j)
         self.max_episode_steps = int(opts.max_episode_steps or EPISODE_GUARD)
         # A UAV battery for the residual-energy bookkeeping (LEACH); only energy_per_step_j
