@@ -6,7 +6,8 @@
 # (K and b from the paper's grid, K ∈ {8, 16, 32, 64}, b ∈ {8, ..., 256}). B does not depend
 # on K: more learners reuse the same experience, they never buy more of it.
 # The K logical learners of a cluster are served by one Learner process (batched update).
-# This is `make up`'s default config; a full run takes minutes on a 2-core machine.
+# The paper's studied setting (`make up` runs configs/quickstart.yaml, smaller); a full run
+# takes minutes on a 2-core machine.
 #   fedhub up configs/pd_chem.yaml [--set protocol.K=32 --set protocol.b=128]
 # Hyper-parameters tuned in issue 7 (docs/results.md, "Tuning"): 300 rounds, 3 seeds, final test
 # success 83.6 ± 0.5 % vs the straight-line heuristic's 74.0 % on the same episodes, random 0 %;

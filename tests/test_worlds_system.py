@@ -136,6 +136,20 @@ def test_export_writes_a_policy_that_acts_in_the_world(trained, tmp_path):
     step = vec.step(pol.act(vec.reset(seed=0)))
     assert step.active.all()
     assert envs.baseline_names(pol.world) == ("random",)
+    # The README's loops: the world's own env from make_env(), acted on by policy(obs)
+    env, steps = pol.make_env(), 0
+    obs, _info = env.reset(seed=0)
+    if world == "cartpole":  # a Gymnasium Env: one observation -> an int
+        done = False
+        while not done and steps < 600:
+            obs, _r, term, trunc, _info = env.step(pol(obs))
+            done, steps = term or trunc, steps + 1
+        assert done
+    else:  # a PettingZoo ParallelEnv: obs dict -> action dict
+        while env.agents and steps < 600:
+            obs, *_ = env.step(pol(obs))
+            steps += 1
+        assert not env.agents
 
 
 @pytest.mark.slow

@@ -111,7 +111,9 @@ class Policy:
                               f"with {sp.n_actions} actions")
 
     def make_env(self, n_uavs: int = 4, seed: int | None = None, **overrides):
-        """The PettingZoo env of the training world and its env params (plus `overrides`)."""
+        """The training world's env with its env params (plus `overrides`): a PettingZoo
+        ParallelEnv of `n_uavs` for a built-in world; a third-party world's own env from its
+        factory (a Gymnasium Env, or a PettingZoo ParallelEnv; `n_uavs` and `seed` unused)."""
         from fedhub import envs
 
         if self.world is None:
