@@ -23,9 +23,9 @@ MAY_IMPORT: dict[str, set[str]] = {
     "protocol.names": set(),
     "protocol.rules": set(),
     "protocol.scheduler": {"protocol.rules"},
-    "protocol.energy": {"protocol.names"},
+    "protocol.energy": {"protocol.names", "configs"},  # configs.load_yaml: its profile files
     "protocol.metrics": set(),
-    "journal.generations": set(),
+    "journal.generations": {"runtime"},  # runtime.runlog.naming_errors: an I/O error names its file
     "journal.explog": {"journal.generations"},
     "journal.experience": {"journal.explog", "journal.generations", "journal.rundir"},
     # RunDir.config(): a typed Config; runtime: its files' names
@@ -34,10 +34,12 @@ MAY_IMPORT: dict[str, set[str]] = {
     "config": {"rl", "envs", "protocol.energy", "protocol.rules", "configs"},
     "actors": {"runtime", "envs", "rl", "config", *PROTOCOL, *JOURNAL},
     "job.chaos": set(),
+    "job.signals": set(),
     "tools.verify": {"config", "protocol.metrics", *JOURNAL},
     "tools.crashpoints": {"config", "journal.generations", "journal.explog", "job.driver",
                           "tools.verify"},
-    "job.driver": {"config", "journal.rundir", "runtime", "actors", "job.chaos"},
+    "job.driver": {"config", "journal.rundir", "runtime", "actors", "job.chaos", "job.signals",
+                   "journal.generations"},  # the crash points of its rows
     "job.tracking": {"config", "protocol.names"},
     "job.prepare": {"config", "runtime", "journal.rundir", "job.driver", "job.chaos",
                     "job.tracking"},
@@ -45,7 +47,7 @@ MAY_IMPORT: dict[str, set[str]] = {
     "study": {"config", "envs", "protocol.metrics", "protocol.names", "job.driver", "job.prepare",
               "journal.rundir"},
     "monitor": {"journal.rundir"},
-    "tools.plot": {"journal.rundir"},
+    "tools.plot": {"journal.rundir", "configs", "envs"},  # a run's world, from its config.yaml
     "job.trainer": {"config", "job.driver", "job.prepare", "job.tracking", "tools.policies",
                     "journal.rundir"},
     "api": {"config", "job.driver", "job.tracking", "job.prepare", "job.trainer"},

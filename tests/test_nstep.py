@@ -162,5 +162,5 @@ def test_the_options_run_through_the_whole_system_in_local_mode(tmp_path):
     d = z["tr/discount_n"].astype(np.float64)[:, None]
     assert np.isclose(d, [g, g**2, g**3], rtol=1e-6).any(axis=1).all()
     assert z["tr/obs"].shape[1] == 22
-    ckpt = driver.latest_checkpoint(run_dir)
+    ckpt = rundir.latest_checkpoint(run_dir)
     assert "v.weight" in rundir.read_global(ckpt)[0]

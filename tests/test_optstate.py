@@ -182,8 +182,10 @@ def test_without_federated_state_the_same_run_ends_elsewhere_and_stores_no_momen
 
 
 def test_a_run_dir_cannot_be_continued_under_the_other_optimizer_state(smoke_copy):
+    # Refused before any actor starts (a resume may not change dqn.*; the global server's own
+    # check stays for a state folder written before folders carried the config's digest)
     cfg = config.load(support.SMOKE, [*FEDERATED, "run.rounds=8"])
-    with pytest.raises(Exception, match="optimizer_state fresh, this run has federated"):
+    with pytest.raises(driver.RunError, match="changed dqn.optimizer_state: 'fresh' -> 'federated'"):
         driver.train(cfg, smoke_copy, resume=True)
 
 

@@ -36,6 +36,7 @@ from fedhub.config.describe import (
     iter_fields,
     json_schema,
     resume_changes,
+    resume_refusal,
     study_digest,
     to_dict,
 )
@@ -114,6 +115,7 @@ __all__ = [
     "parse_override",
     "resolve",
     "resume_changes",
+    "resume_refusal",
     "RESUME_MAY_CHANGE",
     "section_of",
     "study_digest",

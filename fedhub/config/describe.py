@@ -237,6 +237,17 @@ def resume_changes(saved: Config, new: Config) -> list[str]:
             if a.get(key, missing) != b.get(key, missing) and not _may_change(key)]
 
 
+def resume_refusal(saved: Config, new: Config) -> str | None:
+    """Why a run made with `saved` may not continue under `new` (the fields changed that a
+    resume may not), or None."""
+    changed = resume_changes(saved, new)
+    if not changed:
+        return None
+    may = ", ".join(p + ("*" if p.endswith(".") else "") for p in RESUME_MAY_CHANGE)
+    return (f"with a changed {'; '.join(changed)}: its state was made with the run's own "
+            f"config; a resume may change only {may} (start a new run for the rest)")
+
+
 def study_digest(cfg: Config) -> str:
     """A short fingerprint of what made a run's state: every field a resume may not change
     (`RESUME_MAY_CHANGE`). Stored with the server's state and the cluster heads' snapshots,

@@ -12,6 +12,7 @@ import yaml
 
 from fedhub.config.describe import allowed_text, file_fields, from_dict
 from fedhub.config.schema import DQN_DERIVED, MAX_FILE_BYTES, Config, ConfigError
+from fedhub.configs import DuplicateKeyError, load_yaml  # noqa: F401 (re-exported)
 
 # ---------------------------------------------------------------------------------------------
 # Overrides, built-in configs, loading, dumping
@@ -85,35 +86,6 @@ def _read_yaml(text: str, source: str) -> dict:
     return data
 
 
-class DuplicateKeyError(yaml.YAMLError):
-    """A key given twice in one mapping of a YAML file."""
-
-
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """PyYAML's safe loader, except that a key given twice in one mapping is an error (PyYAML
-    keeps the last one silently: `rounds: 2` then `rounds: 3` would run 3 rounds unsaid)."""
-
-    def construct_mapping(self, node, deep=False):
-        seen: dict = {}
-        for key_node, _value in node.value:
-            if key_node.tag == "tag:yaml.org,2002:merge":
-                continue  # `<<: *base`: merged keys may be overridden, as YAML says
-            key = self.construct_object(key_node, deep=True)
-            try:
-                first = seen.setdefault(key, key_node)
-            except TypeError:  # an unhashable key: the base loader names it
-                continue
-            if first is not key_node:
-                raise DuplicateKeyError(f"the key {key!r} is given twice (lines "
-                                        f"{first.start_mark.line + 1} and "
-                                        f"{key_node.start_mark.line + 1}); give each key once")
-        return super().construct_mapping(node, deep=deep)
-
-
-def load_yaml(text: str):
-    """YAML text as data, as `yaml.safe_load` reads it but refusing a key given twice
-    (`DuplicateKeyError`, a `yaml.YAMLError`): every YAML file a user writes is read by this."""
-    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
 
 
 @functools.lru_cache(maxsize=32)

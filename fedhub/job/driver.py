@@ -12,7 +12,6 @@ checkpoint and stops every actor; a second request abandons the round.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import os
 import threading
@@ -21,6 +20,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from fedhub import config as config_mod
+from fedhub.job.signals import RoundReport, StopSignal
 from fedhub.journal import generations, rundir
 
 CHECKPOINTS_KEPT = 2
@@ -45,48 +45,8 @@ class RunError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------
-# Run directory
-# ---------------------------------------------------------------------------------------------
-
-
-latest_checkpoint = rundir.latest_checkpoint
-
-
-# ---------------------------------------------------------------------------------------------
 # The job
 # ---------------------------------------------------------------------------------------------
-
-
-class StopSignal:
-    """Stop requests from signal handlers and UI events (e.g. the monitor's 'q').
-
-    `request()` is safe to call from a signal handler. One request stops after the round in
-    flight; two abandon it.
-    """
-
-    def __init__(self, *events: threading.Event):
-        self._n = 0
-        self.events = list(events)
-
-    def request(self) -> None:
-        self._n += 1
-
-    def count(self) -> int:
-        return self._n + sum(1 for e in self.events if e.is_set())
-
-    def is_set(self) -> bool:
-        return self.count() > 0
-
-
-@dataclasses.dataclass
-class RoundReport:
-    """What `on_round` receives after each completed round."""
-
-    round: int
-    rounds_total: int
-    global_row: dict
-    cluster_rows: list[dict]
-    events: list[dict]
 
 
 def init_system(run_dir: Path, cfg: config_mod.Config):
@@ -113,18 +73,14 @@ def resume_point(cfg: config_mod.Config, run_dir: str | os.PathLike) -> dict:
     and the rows already written. Raises `RunError` naming the damaged files when the run dir
     has progress that cannot be continued, or the fields `cfg` changes that a resume may not
     (`config.resume_changes`); `finished` says the run has nothing left to do."""
-    saved_path = rundir.RunDir(run_dir).config_path
     try:
-        saved = config_mod.load(saved_path, check_env=False)
+        saved = config_mod.load(rundir.RunDir(run_dir).config_path, check_env=False)
     except config_mod.ConfigError as exc:
         raise RunError(f"cannot resume {str(run_dir)!r}: its {rundir.CONFIG} is not a valid "
                        f"config: {exc}") from None
-    changed = config_mod.resume_changes(saved, cfg)
-    if changed:
-        may = ", ".join(p + ("*" if p.endswith(".") else "") for p in config_mod.RESUME_MAY_CHANGE)
-        raise RunError(f"cannot resume {str(run_dir)!r} with a changed {'; '.join(changed)}: its "
-                       f"state was made with the run's own config; a resume may change only "
-                       f"{may} (start a new run for the rest)")
+    refused = config_mod.resume_refusal(saved, cfg)
+    if refused:
+        raise RunError(f"cannot resume {str(run_dir)!r} {refused}")
     try:
         return rundir.resume_check(run_dir, cfg.run.rounds, config_mod.study_digest(cfg))
     except rundir.RunDirError as exc:

@@ -108,17 +108,14 @@ class Client(pending.PendingCalls):
             for t in _DEATH_TOPICS:
                 self.sub.subscribe(t)
             self.sub.connect(events_address)
-            # The SUB socket is watched through its ZMQ_FD as a plain fd: a 0MQ socket in
-            # zmq_poll costs a ZMQ_EVENTS check (a syscall) per pass, ~6 us per round trip.
-            # The fd is edge-triggered: it signals once new messages arrive after the socket
-            # was read until EAGAIN, which `_drain_events` always does (here first: a pipe
-            # that was never read does not signal its first message).
+            # Watched through its ZMQ_FD (a 0MQ socket in zmq_poll costs a syscall a pass, ~6 us
+            # a round trip). Edge-triggered: it signals new messages once the socket was read to
+            # EAGAIN, as `_drain_events` does (first here: an unread pipe never signals).
             self._sub_fd = self.sub.get(zmq.FD)
             self.poller.register(self._sub_fd, zmq.POLLIN)
-        # Where the run's actors are (an address prefix: `ipc://<sock dir>/` or
-        # `tcp://<host>:`): a handle, which may have come over the wire, naming an address
-        # elsewhere is refused, so that no message can point a caller at a listener outside the
-        # run (which would receive the run's token with every call).
+        # Where the run's actors are (`ipc://<sock dir>/` or `tcp://<host>:`): a handle naming
+        # an address elsewhere is refused, so no message can point a caller at a listener
+        # outside the run (which would get the run's token with every call).
         self.actors_at = actors_at
         self.closed = False
         self.failed: BaseException | None = None  # the supervisor failed: every call fails
@@ -133,8 +130,7 @@ class Client(pending.PendingCalls):
             return
         rest = address[len(at):] if address.startswith(at) else None
         if not rest or "/" in rest:  # ipc: not in a folder below the run's socket folder
-            raise ValueError(f"actor address {address!r} is not one of this run's ({at}...): "
-                             "refused")
+            raise ValueError(f"actor address {address!r} is not one of this run's ({at}...)")
 
     def _socket(self, address: str) -> zmq.Socket:
         s = self.socks.get(address)
@@ -342,9 +338,7 @@ def set_client(client: Client | None) -> None:
 def known_incarnation(handle) -> int:
     """The newest incarnation of `handle`'s actor known in this process (for handle encoding)."""
     c = _client
-    if c is None:
-        return handle.incarnation
-    return max(handle.incarnation, c.known.get(handle.name, 0))
+    return handle.incarnation if c is None else max(handle.incarnation, c.known.get(handle.name, 0))
 
 
 def _forget_client_after_fork() -> None:
@@ -363,9 +357,8 @@ def current_client():
 def get_client() -> Client:
     c = _client
     if c is None:  # (reset in a forked child, so no getpid() per call)
-        raise RuntimeError(
-            "no fedhub runtime in this process: call rt.init(...) first (or call from an actor)"
-        )
+        raise RuntimeError("no fedhub runtime in this process: call rt.init(...) first (or call "
+                           "from an actor)")
     return c
 
 

@@ -70,7 +70,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunData:
 
 
 def _env_section(run_dir: str | os.PathLike[str]) -> dict | None:
-    from fedhub.config import load_yaml
+    from fedhub.configs import load_yaml
 
     try:
         env = (load_yaml(rundir.RunDir(run_dir).config_path.read_text()) or {}).get("env") or {}

@@ -291,7 +291,7 @@ def load_profiles(name_or_path: str | os.PathLike = "default") -> Profiles:
 def _load_file(path: Path) -> Profiles:
     if not path.is_file():
         raise EnergyProfileError(f"energy profile file {str(path)!r} does not exist")
-    from fedhub.config.files import load_yaml  # here: the config package imports this one
+    from fedhub.configs import load_yaml
 
     try:
         doc = load_yaml(path.read_text(encoding="utf-8")) or {}
