@@ -282,6 +282,35 @@ def test_a_config_edited_under_its_state_is_refused_before_any_actor_starts(fini
             update={"rounds": 6})}), d, resume=True)
 
 
+def test_a_state_ahead_of_the_rows_names_its_folders_and_the_way_on(finished_run, tmp_path):
+    # Prepare: metrics.jsonl cut after round 2 of 4 (damage: a crash leaves at most one round
+    # without rows), so every state past round 3 is ahead of the rows
+    import re
+    import shutil
+
+    src, cfg = finished_run
+    d = _copy(src, tmp_path / "run")
+    lines = (d / rundir.METRICS).read_text().splitlines(keepends=True)
+    (d / rundir.METRICS).write_text("".join(x for x in lines if json.loads(x)["round"] <= 1))
+    (d / rundir.SUMMARY).unlink()
+    # Execute: the refusal, then what it says to do
+    with pytest.raises(driver.RunError) as exc:
+        driver.train(cfg, d, resume=True)
+    msg = str(exc.value)
+    moved = re.search(r"move (.+?) out of the run dir", msg)
+    assert moved, msg
+    for name in moved.group(1).split(", "):
+        shutil.move(str(d / name), str(tmp_path / name.replace("/", "_")))
+    summary = driver.train(cfg, d, resume=True)
+    # Assert: named (the state's folder, both readings), and the way on works: the rounds past
+    # the rows are rebuilt from the logs, nothing logged twice
+    assert "metrics.jsonl ends at round 2" in msg and "or that state is not this run's" in msg
+    assert "state/" in moved.group(1) and "the resume continues from " in msg
+    assert summary["rounds"] == cfg.run.rounds
+    rep = verify.verify(d)
+    assert rep.ok, rep.problems
+
+
 def test_a_snapshot_that_is_not_the_clusters_is_skipped_on_rebuild(finished_run, tmp_path):
     # Prepare: the newest snapshot of cluster 0 replaced by its round-2 one (under the newer
     # name): loaded, it would silently drop the rounds since

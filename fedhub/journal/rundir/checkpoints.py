@@ -178,14 +178,17 @@ def _foreign(d: Path, digest: str | None) -> str | None:
             f"copied from another run, or {CONFIG} was edited")
 
 
-def newest_global(run_dir: PathLike, digest: str | None = None) -> Path | None:
+def newest_global(run_dir: PathLike, digest: str | None = None,
+                  upto: int | None = None) -> Path | None:
     """Where a (re)started global server continues from: the complete folder, of the per-round
     commits in `state/` and the checkpoints, that holds the latest round (None: nothing);
-    with `digest` (the run's `study_digest`), only a folder made with that config."""
+    with `digest` (the run's `study_digest`), only a folder made with that config; with `upto`,
+    the latest round <= upto."""
     best: tuple[int, Path] | None = None
     for d in global_folders(run_dir):
         r = global_round(d) if d.is_dir() else None
-        if r is not None and (best is None or r > best[0]) and _foreign(d, digest) is None:
+        if (r is not None and (upto is None or r <= upto) and (best is None or r > best[0])
+                and _foreign(d, digest) is None):
             best = (r, d)
     return None if best is None else best[1]
 
@@ -305,9 +308,19 @@ def resume_check(run_dir: PathLike, rounds_total: int, digest: str | None = None
         raise RunDirError(f"cannot resume {str(run_dir)!r}: it has {rows_done + 1} rounds of rows "
                           f"but no complete global state to continue from: {'; '.join(why)}")
     if rows_done < completed - 1:
+        # A crash leaves at most the round in flight without rows: this is damage, or a state
+        # copied in. Say which folders, and the newest one the rows do reach.
+        ahead = [d for d in global_folders(run_dir) if d.is_dir() and not check_manifest(d)
+                 and (global_round(d) or -1) > rows_done + 1]
+        fits = newest_global(run_dir, digest, upto=rows_done + 1)
+        names = ", ".join(str(d.relative_to(run_dir)) for d in ahead)
+        hint = (f"; if those rows are what happened, move {names} out of the run dir and the "
+                f"resume continues from {fits.relative_to(run_dir)} (round {global_round(fits) + 1})"
+                if fits and ahead else "")
         raise RunDirError(f"cannot resume {str(run_dir)!r}: {METRICS} ends at round "
-                          f"{rows_done + 1} but the state is at round {completed + 1}: rows are "
-                          f"missing that cannot be regenerated (is {METRICS} damaged?)")
+                          f"{rows_done + 1} but the state ({src.relative_to(run_dir)}) is at "
+                          f"round {completed + 1}: rows are missing that cannot be regenerated "
+                          f"({METRICS} damaged or cut), or that state is not this run's{hint}")
     return {"source": src, "completed": completed, "rows_done": rows_done,
             "finished": completed >= rounds_total - 1 and rows_done >= completed,
             "damaged": damaged}
