@@ -311,6 +311,24 @@ def test_a_state_ahead_of_the_rows_names_its_folders_and_the_way_on(finished_run
     assert rep.ok, rep.problems
 
 
+def test_an_actor_that_cannot_start_ends_the_run_with_run_failed_and_a_summary(finished_run,
+                                                                             tmp_path):
+    # Prepare: cluster 0's log replaced by a file that is no experience log (its head cannot
+    # even be constructed)
+    src, cfg = finished_run
+    d = _copy(src, tmp_path / "run")
+    _log(d).write_bytes(b"this is not a log" * 8)
+    cfg6 = config.load(SMOKE, [*crashpoints.DEFAULT_OVERRIDES, "runtime.mode=local", "run.rounds=6"])
+    # Execute
+    with pytest.raises(Exception, match="not an experience log"):
+        driver.train(cfg6, d, resume=True)
+    # Assert: said in the run dir as a failure in a round would be
+    failed = [e for e in _events(d) if e["kind"] == "run_failed"]
+    summary = json.loads((d / rundir.SUMMARY).read_text())
+    assert failed and "not an experience log" in failed[-1]["error"]
+    assert summary["stopped"] and "not an experience log" in summary["error"]
+
+
 def test_a_snapshot_that_is_not_the_clusters_is_skipped_on_rebuild(finished_run, tmp_path):
     # Prepare: the newest snapshot of cluster 0 replaced by its round-2 one (under the newer
     # name): loaded, it would silently drop the rounds since

@@ -170,7 +170,11 @@ class Driver:
                 return self.already_finished()
         self.prepare_dir()
         with init_system(self.run_dir, self.cfg) as system:
-            self.start(system)
+            try:
+                self.start(system)
+            except BaseException as exc:  # e.g. an actor that cannot start: said in the run dir too
+                self.fail(exc)
+                raise
             stopped = self.rounds_loop()
             return self.finish(stopped)
 
@@ -396,7 +400,8 @@ class Driver:
         # error that ended the job.
         rundir.release_space(self.run_dir)
         try:
-            self.metrics.close()
+            if self.metrics is not None:
+                self.metrics.close()
             failed = rundir.summary_from_metrics(self.run_dir, self.rounds)
             failed.rounds = self.completed + 1
             _finish(failed, self.cfg, True, self.wall_time(), self.last_ckpt, err)
