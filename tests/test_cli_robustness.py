@@ -121,6 +121,8 @@ def test_an_unknown_option_is_a_usage_error(name, capsys, world):
     (["render", "--policy", "heuristc", "--out", "x.png"], "heuristc: no such file"),
     (["chaos", ".", "kil", "explorer"], "invalid choice: 'kil'"),
     (["up", "smoke", "--more", "3"], "--more N continues a run"),
+    (["init", "--param", "id=CartPole-v1"], "--param sets a keyword argument of a --world"),
+    (["advise", ".", "--energy-budget", "-5"], "--energy-budget is joules > 0"),
 ])
 def test_a_typo_says_what_is_wrong(argv, needle, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -19,14 +19,18 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from fedhub.study.table import unusable
 
-    why = unusable(args.dir)
-    if why is not None:
-        print(f"fedhub advise: {why[1]}", file=sys.stderr)
-        return why[0]
+    if args.energy_budget is not None and not args.energy_budget > 0:
+        print(f"fedhub advise: --energy-budget is joules > 0, got {args.energy_budget:g}",
+              file=sys.stderr)
+        return 2
     if args.target is not None and not 0.0 <= args.target <= 1.0:
         print(f"fedhub advise: --target is a success rate in [0, 1], got {args.target}",
               file=sys.stderr)
         return 2
+    why = unusable(args.dir)
+    if why is not None:
+        print(f"fedhub advise: {why[1]}", file=sys.stderr)
+        return why[0]
     from fedhub.study.advise import advise, table
 
     res = advise(args.dir, args.energy_budget, args.target, out=args.out or args.dir)

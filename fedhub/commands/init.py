@@ -84,6 +84,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"fedhub init: {out} exists (use --force to overwrite)", file=sys.stderr)
         return 2
     try:
+        if args.param and not args.world:
+            raise config.ConfigError("", "--param sets a keyword argument of a --world factory; "
+                                     "for a built-in config, edit the written file or use "
+                                     "`fedhub up FILE --set env.params.KEY=VALUE`")
         if args.world:
             if args.name:
                 raise config.ConfigError("", "give a built-in NAME or --world, not both")

@@ -265,8 +265,11 @@ def run_job(job, args: argparse.Namespace, out: Output) -> int:
         return _fail(str(exc))
     except Exception as exc:  # the job failed: the run dir says why, and it can be resumed
         out(f"fedhub up: run failed: {type(exc).__name__}: {exc}", err=True)
-        out(f"fedhub up: the last checkpoint is kept; continue with: fedhub up --resume {run_dir}",
-            err=True)
+        src = rundir.newest_global(run_dir)
+        kept = ("no round was committed yet; once the cause is fixed, this starts it afresh"
+                if src is None else f"its state after round {rundir.global_round(src) + 1} is "
+                f"kept; once the cause is fixed, continue with")
+        out(f"fedhub up: {kept}: fedhub up --resume {run_dir}", err=True)
         return 1
     finally:
         for s, h in old.items():
