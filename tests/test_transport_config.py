@@ -66,3 +66,15 @@ def test_transport_fields_are_checked():
         config.load(SMOKE, ["runtime.curve_keys=/some/keys"])  # CURVE needs tcp
     with pytest.raises(config.ConfigError, match="runtime.transport"):
         config.load(SMOKE, ["runtime.transport=udp"])
+
+
+def test_a_keys_folder_without_keys_is_refused_before_the_run_dir_is_made(tmp_path, capsys):
+    from fedhub import cli
+
+    # Execute
+    rc = cli.main(["up", "smoke", "--no-tui", "--run-dir", str(tmp_path / "run"), "--set",
+                   "runtime.transport=tcp", "--set", f"runtime.curve_keys={tmp_path / 'nokeys'}"])
+    # Assert: a config error naming the field and `fedhub keys`; nothing created
+    err = capsys.readouterr().err
+    assert rc == 2 and "runtime.curve_keys" in err and "fedhub keys" in err, err
+    assert not (tmp_path / "run").exists()

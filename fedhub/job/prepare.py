@@ -107,6 +107,13 @@ def check_job(cfg: config_mod.Config, chaos: str | None = None) -> None:
         from fedhub.runtime import ray_backend
 
         ray_backend.require_ray()
+    if cfg.runtime.mode == "process" and cfg.runtime.curve_keys is not None:
+        from fedhub.runtime import keys
+
+        try:
+            keys.load_keys(cfg.runtime.curve_keys)
+        except FileNotFoundError as exc:  # before the run dir is made, not at the actors' start
+            raise config_mod.ConfigError("runtime.curve_keys", str(exc)) from None
 
 
 def prepare(config: Any = None, *, run_dir: str | os.PathLike | None = None, resume: bool = False,
