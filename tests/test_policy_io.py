@@ -69,6 +69,24 @@ def test_export_weights_only_then_eval_gives_the_runs_own_success(trained, tmp_p
     assert res["random"]["success_rate"] < res["success_rate"]
 
 
+def test_export_to_a_directory_or_a_failing_write_leaves_no_temporary_file(trained, tmp_path,
+                                                                           capsys, monkeypatch):
+    run_dir, _evals = trained
+    # Execute / Assert: a directory as --out is named, nothing written in it
+    (tmp_path / "d").mkdir()
+    assert cli.main(["export", str(run_dir), "--out", str(tmp_path / "d")]) == 2
+    assert "is a directory" in capsys.readouterr().err and list((tmp_path / "d").iterdir()) == []
+    # ... and a write that fails midway (here torch.save) leaves neither the file nor its .tmp
+    def broken_save(obj, f):
+        Path(f).write_bytes(b"half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    assert cli.main(["export", str(run_dir), "--out", str(tmp_path / "p.pt")]) == 2
+    assert "No space left" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+
+
 def test_eval_of_the_run_dir_equals_eval_of_the_export(trained, tmp_path, capsys):
     run_dir, evals = trained
     out = tmp_path / "p.pt"

@@ -306,19 +306,24 @@ def export(source: str | os.PathLike, out: str | os.PathLike, round: int | None 
     out = Path(out)
     if out.suffix == ".json":
         raise PolicyError(f"--out {out}: the .json name is the sidecar's; give e.g. policy.pt")
+    if out.is_dir():
+        raise PolicyError(f"--out {out} is a directory; give a file, e.g. {out / 'policy.pt'}")
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {k: v for k, v in pol.meta.items() if k != "source"}
     meta.setdefault("format", FORMAT)
     meta.setdefault("architecture", {"class": "fedhub.rl.dqn.QNet", "layer_sizes": pol.layer_sizes,
                                      "activation": "relu"})
     meta["exported_from"] = pol.meta.get("source")
-    tmp = out.with_name(out.name + ".tmp")
-    torch.save(pol.state_dict(), tmp)
-    os.replace(tmp, out)
     side = sidecar_path(out)
-    tmp = side.with_name(side.name + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2) + "\n")
-    os.replace(tmp, side)
+    for path, write in ((out, lambda f: torch.save(pol.state_dict(), f)),
+                        (side, lambda f: f.write_text(json.dumps(meta, indent=2) + "\n"))):
+        tmp = path.with_name(path.name + ".tmp")
+        try:  # aside, then in place: a failure leaves the old file (or none) and no .tmp
+            write(tmp)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
     return meta
 
 
