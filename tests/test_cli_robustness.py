@@ -116,6 +116,7 @@ def test_an_unknown_option_is_a_usage_error(name, capsys, world):
     (["up", "smok"], "built-in: "),
     (["validate", "smoke", "--set", "protocol.k=8"], "did you mean K?"),
     (["validate", "smoke", "--set", "dqn.lr=0"], "dqn.lr: got 0"),
+    (["validate", "smoke", "--set", "env.params.failure_penalt=3"], "(did you mean failure_penalty?)"),
     (["init", "smok"], "no built-in config 'smok'"),
     (["render", "--env", "pd_chm", "--out", "x.png"], "unknown env 'pd_chm'"),
     (["render", "--policy", "heuristc", "--out", "x.png"], "heuristc: no such file"),

@@ -17,9 +17,11 @@ def run(args) -> int:
 
     try:
         d = generate_keys(args.dir, overwrite=args.force)
-    except FileExistsError as exc:
-        print(f"fedhub keys: {exc}", file=sys.stderr)
+    except FileExistsError:
+        print(f"fedhub keys: {args.dir} already holds keys (--force replaces them; a run using "
+              f"them then needs the new ones)", file=sys.stderr)
         return 2
     print(f"wrote CURVE keys to {d}: server.key(_secret), client.key(_secret), authorized/")
-    print(f"use them with rt.init(..., transport='tcp', curve_keys={str(d)!r})")
+    print(f"use them with: fedhub up CONFIG --set runtime.transport=tcp --set "
+          f"runtime.curve_keys={d}")
     return 0

@@ -26,7 +26,14 @@ def check_env_section(env: EnvConfig) -> None:
             try:
                 envs.make_params(env.name, **env.params)
             except envs.ParamsError as exc:
-                raise RuleError(f"params.{exc.key}" if exc.key else "params", exc.reason) from None
+                hint = ""
+                if exc.key and exc.key not in envs.params_class(env.name).model_fields:
+                    from fedhub.config.describe import did_you_mean
+
+                    hint = did_you_mean(exc.key, envs.params_class(env.name).model_fields)
+                head, sep, rest = exc.reason.partition("; allowed")
+                raise RuleError(f"params.{exc.key}" if exc.key else "params",
+                                head + hint + sep + rest) from None
         else:
             registry.spec(env.name, env.params, env.world_options())
         if env.kappa:
