@@ -147,6 +147,22 @@ def test_resume_with_more_trains_that_many_rounds_beyond_those_done(tmp_path, st
     assert rundir.read_summary(run_dir)["rounds"] == 4
 
 
+def test_resume_with_fewer_rounds_than_done_says_so_and_changes_nothing(tmp_path):
+    # Prepare: a finished 3-round run
+    run_dir = tmp_path / "run"
+    fedhub.train(SMOKE, run_dir=run_dir, mode="local", rounds=3)
+    before = (run_dir / rundir.CONFIG).read_bytes()
+    # Execute
+    res = subprocess.run([sys.executable, "-m", "fedhub", "up", "--resume", str(run_dir),
+                          "--rounds", "2", "--no-tui"], capture_output=True, text=True,
+                         timeout=TIMEOUT)
+    # Assert: the rounds done, not the asked total, and the run as it was
+    assert res.returncode == 0, res.stderr
+    assert "has 3 rounds done, more than --rounds 2" in res.stdout, res.stdout
+    assert (run_dir / rundir.CONFIG).read_bytes() == before
+    assert rundir.read_summary(run_dir)["rounds"] == 3
+
+
 def test_header_says_when_each_local_step_draws_its_own_minibatch(tmp_path):
     from fedhub import config
     from fedhub.commands.up import header_line

@@ -180,8 +180,12 @@ def run(args: argparse.Namespace) -> int:
     if isinstance(job, int):
         return job
     if job.finished:
-        out(f"fedhub up: {job.run_dir} already finished all {job.cfg.run.rounds} rounds; nothing "
-            f"to do (give --more N to train N rounds further)")
+        done = _rounds_done(job.run_dir)
+        what = (f"has {done} rounds done, more than --rounds {job.cfg.run.rounds} (a run is not "
+                f"cut back)" if done > job.cfg.run.rounds else
+                f"already finished all {job.cfg.run.rounds} rounds")
+        out(f"fedhub up: {job.run_dir} {what}; nothing to do (give --more N to train N rounds "
+            f"further)")
         return _verified(job.cfg, Path(job.run_dir), out)
     if job.resume and (args.rounds is not None or args.more is not None):
         _say_new_total(out, job)
