@@ -30,6 +30,13 @@ def test_readme_lists_every_builtin_config():
     assert _readme_up_names() == set(builtin_configs())
 
 
+def test_the_api_doc_lists_every_builtin_config():
+    line = next(x for x in (ROOT / "docs" / "api.md").read_text().split("\n\n")
+                if "a built-in name (" in x)
+    listed = re.search(r"a built-in name \(([^)]*)\)", line.replace("\n", " "))
+    assert listed and set(re.findall(r"`([a-z0-9_]+)`", listed.group(1))) == set(builtin_configs())
+
+
 def test_readme_lists_every_command():
     from fedhub import cli
 

@@ -5,6 +5,7 @@ CartPole-v1 / Pendulum-v1, MPE2 simple_spread)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -320,3 +321,26 @@ def test_the_twenty_line_world_of_the_docs_trains(tmp_path, monkeypatch):
     # is_success): the random baseline walks to the end of a 4-cell corridor sometimes.
     assert summary["rounds"] == 4 and summary["final_success_rate"] is not None
     assert envs.evaluate("my_pkg.worlds:make_env", "random", 20, 0, length=2)["success_rate"] > 0
+
+
+def test_the_docs_commands_find_a_world_package_in_the_current_folder(tmp_path):
+    # Prepare: the docs' corridor as my_pkg beside the config, as a user follows the page
+    doc = (ROOT / "docs" / "worlds.md").read_text()
+    (tmp_path / "my_pkg").mkdir()
+    (tmp_path / "my_pkg" / "__init__.py").write_text("")
+    (tmp_path / "my_pkg" / "worlds.py").write_text(doc.split("```python\n", 1)[1].split("```", 1)[0])
+    exe = Path(sys.executable).with_name("fedhub")  # the console script: no cwd on its sys.path
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    # Execute
+    init = subprocess.run([str(exe), "init", "--world", "my_pkg.worlds:make_env", "--param",
+                           "length=12", "--out", "corridor.yaml"], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=120)
+    check = subprocess.run([str(exe), "validate", "corridor.yaml"], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=120)
+    elsewhere = subprocess.run([str(exe), "validate", str(tmp_path / "corridor.yaml")],
+                               cwd=tmp_path.parent, env=env, capture_output=True, text=True,
+                               timeout=120)
+    # Assert: found from its folder; from another folder, the error says where it looked
+    assert init.returncode == 0, init.stderr
+    assert check.returncode == 0, check.stderr
+    assert elsewhere.returncode == 2 and "the current folder was searched too" in elsewhere.stderr

@@ -22,6 +22,7 @@ import importlib
 import inspect
 import json
 import math
+import os
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -147,15 +148,37 @@ class WorldOptions:
         return opts
 
 
+def _import_here_too(mod_name: str):
+    """`importlib.import_module`, and if its top package is not found, again with the current
+    folder on `sys.path` (as `python -m` has it, and the console script does not): a world in
+    a package beside the config runs as docs/worlds.md shows. The folder stays on the path, so
+    the actor processes started later (their forkserver takes this sys.path) import it too."""
+    import sys
+
+    try:
+        return importlib.import_module(mod_name)
+    except ModuleNotFoundError as exc:
+        here = os.getcwd()
+        if exc.name != mod_name.split(".")[0] or here in sys.path or "" in sys.path:
+            raise
+        sys.path.insert(0, here)
+        try:
+            return importlib.import_module(mod_name)
+        except ModuleNotFoundError:
+            sys.path.remove(here)
+            raise
+
+
 def _import_path(path: str, field: str) -> Any:
     mod_name, _, attr = path.partition(":")
     if not mod_name or not attr:
         raise WorldError(field, f"got {path!r}: an import path is 'package.module:name'")
     try:
-        obj = importlib.import_module(mod_name)
+        obj = _import_here_too(mod_name)
     except ImportError as exc:
-        raise WorldError(field, f"got {path!r}: cannot import {mod_name!r} ({exc}); install the "
-                         "package that provides it or fix the path") from None
+        raise WorldError(field, f"got {path!r}: cannot import {mod_name!r} ({exc}; the current "
+                         "folder was searched too); install the package that provides it or fix "
+                         "the path") from None
     for part in attr.split("."):
         if not hasattr(obj, part):
             raise WorldError(field, f"got {path!r}: module {mod_name!r} has no {attr!r}")
