@@ -108,26 +108,35 @@ def test_sweep_runs_a_2x1_grid_and_resumes(tmp_path, capsys):
         assert len(list(csv.DictReader(f))) == 2
 
 
-def test_ctrl_c_stops_a_sweep_with_a_line_not_a_traceback_and_leaves_no_worker(tmp_path):
+@pytest.mark.parametrize("to", ["group", "parent"])
+def test_ctrl_c_stops_a_sweep_with_a_line_not_a_traceback_and_leaves_no_worker(tmp_path, to):
+    # (to the parent only, as `kill -INT PID` does: its worker never sees the interrupt and
+    # must be ended by the parent, not waited for)
     import os
     import signal
     import subprocess
     import sys
     import time
 
-    p = write_spec(tmp_path / "s.yaml", set={**TINY_SET, "run.rounds": 400})
+    p = write_spec(tmp_path / "s.yaml", set={**TINY_SET, "run.rounds": 100_000})  # endless here
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "fedhub", "sweep", str(p), "--out", str(out),
                              "--workers", "1", "--no-progress"], start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONFAULTHANDLER": "1"})
     try:
         deadline = time.monotonic() + 120
         while not list((out / "trials").glob("*/metrics.jsonl")) and time.monotonic() < deadline:
             time.sleep(0.2)  # a trial is under way
         assert time.monotonic() < deadline, "no trial started"
         # Execute: what a terminal's Ctrl-C does (SIGINT to the whole foreground group)
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
+        (os.killpg if to == "group" else os.kill)(proc.pid, signal.SIGINT)
+        try:
+            _, err = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:  # where it hangs: every thread's stack (faulthandler)
+            proc.send_signal(signal.SIGABRT)
+            _, err = proc.communicate(timeout=30)
+            raise AssertionError(f"the sweep did not end after Ctrl-C:\n{err[-6000:]}") from None
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)

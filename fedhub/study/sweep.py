@@ -291,12 +291,15 @@ class LocalEngine:
 def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
     """On an interrupt: end the workers now (a trial in flight is continued from its run dir by
     the next `fedhub sweep` of the same spec) instead of waiting for their trials to finish."""
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+    # The workers first: shutdown() forgets them (`_processes = None`), and a worker whose trial
+    # did not see the Ctrl-C would run it to its end while the pool's exit thread waits for it.
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for proc in procs:
         if proc.is_alive():
             proc.kill()
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+    for proc in procs:
         proc.join(timeout=10)
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def run_sweep(spec: Spec, out: Path, engine, *, progress: bool = True, echo=print) -> dict:
