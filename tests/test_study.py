@@ -120,10 +120,14 @@ def test_ctrl_c_stops_a_sweep_with_a_line_not_a_traceback_and_leaves_no_worker(t
 
     p = write_spec(tmp_path / "s.yaml", set={**TINY_SET, "run.rounds": 100_000})  # endless here
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "fedhub", "sweep", str(p), "--out", str(out),
-                             "--workers", "1", "--no-progress"], start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+    # stderr to a file, and the parent's own exit waited for: a pipe stays open while any child
+    # (the forkserver, a worker) holds it, so its EOF says nothing about the sweep's exit
+    err_path = tmp_path / "stderr.txt"
+    with open(err_path, "w") as err_file:
+        proc = subprocess.Popen([sys.executable, "-m", "fedhub", "sweep", str(p), "--out",
+                                 str(out), "--workers", "1", "--no-progress"],
+                                start_new_session=True, stdout=subprocess.DEVNULL,
+                                stderr=err_file, env={**os.environ, "PYTHONFAULTHANDLER": "1"})
     try:
         deadline = time.monotonic() + 120
         while not list((out / "trials").glob("*/metrics.jsonl")) and time.monotonic() < deadline:
@@ -132,15 +136,17 @@ def test_ctrl_c_stops_a_sweep_with_a_line_not_a_traceback_and_leaves_no_worker(t
         # Execute: what a terminal's Ctrl-C does (SIGINT to the whole foreground group)
         (os.killpg if to == "group" else os.kill)(proc.pid, signal.SIGINT)
         try:
-            _, err = proc.communicate(timeout=120)
+            proc.wait(timeout=120)
         except subprocess.TimeoutExpired:  # where it hangs: every thread's stack (faulthandler)
             proc.send_signal(signal.SIGABRT)
-            _, err = proc.communicate(timeout=30)
-            raise AssertionError(f"the sweep did not end after Ctrl-C:\n{err[-6000:]}") from None
+            proc.wait(timeout=30)
+            raise AssertionError("the sweep did not end after Ctrl-C:\n"
+                                 + err_path.read_text()[-8000:]) from None
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=30)
+    err = err_path.read_text()
     # Assert
     assert proc.returncode == 130, err
     assert "interrupted" in err and "run the same command again" in err.lower()

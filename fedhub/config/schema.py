@@ -352,8 +352,7 @@ class LoggingConfig(Section):
     tensorboard: bool = False
     """write TensorBoard event files under RUN_DIR/tensorboard/ (pip install fedhub[tensorboard])"""
     mlflow: bool = False
-    """MLflow: not built in, a run with it true is refused before it starts (a backend class
-    registered under the name 'mlflow' in fedhub.job.tracking would take it)"""
+    """MLflow: not built in, a run with it true is refused before it starts (a tracking backend registered as 'mlflow' would take it)"""
     wandb: bool = False
     """log the round metrics to Weights & Biases under RUN_DIR/wandb/ (pip install 'fedhub[wandb]'; WANDB_MODE=offline keeps them local)"""
 
