@@ -233,6 +233,19 @@ def _config_seed_edited(d):
     return "made with another config"
 
 
+def _config_emptied(d):
+    (d / rundir.CONFIG).write_text("")
+    return "config.yaml' is empty"
+
+
+def _magic_and_last_commit_damaged(d):
+    _flip(_log(d), 3)
+    recs, _dm, _t = explog.read_log(_log(d))
+    last = max((r for r in recs if r.kind == explog.COMMITTED), key=lambda r: r.round)
+    _flip(_log(d), last.offset + 29)
+    return f"round {last.round} (committed record), its header is damaged"
+
+
 def _snapshot_under_another_round(d):
     snaps = sorted(rundir.replay_dir(d, 0).glob("snapshot-*"))
     old, new = snaps[0], snaps[-1]
@@ -257,7 +270,8 @@ def _snapshot_of_another_cluster(d):
 @pytest.mark.parametrize("damage", [_damage_state, _damage_snapshot, _damage_header,
                                     _log_a_round_twice, _no_state_left, _old_log_format,
                                     _row_field_renamed, _summary_garbage, _config_seed_edited,
-                                    _snapshot_under_another_round, _snapshot_of_another_cluster],
+                                    _snapshot_under_another_round, _snapshot_of_another_cluster,
+                                    _config_emptied, _magic_and_last_commit_damaged],
                          ids=lambda f: f.__name__.strip("_"))
 def test_verify_says_broken_and_names_each_kind_of_damage(finished_run, tmp_path, damage):
     # Prepare

@@ -30,6 +30,12 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(rep.to_dict(), default=str))
     else:
         f = rep.facts
+        if f.get("rounds_total") is None:  # not even its config could be read: only problems
+            print(f"{d}: its config cannot be read, so nothing else was checked")
+            for p in rep.problems:
+                print(f"  PROBLEM: {p}")
+            print(f"BROKEN: {len(rep.problems)} problem(s)")
+            return 1
         log = (f"{f.get('transitions')} transitions logged, {f.get('transitions_duplicated')} "
                f"counted twice, {f.get('transitions_lost')} lost, {f.get('damaged_records')} "
                f"damaged records" if f.get("experience_log", True)
