@@ -124,8 +124,13 @@ def test_ctrl_c_stops_a_sweep_with_a_line_not_a_traceback_and_leaves_no_worker(t
     # (the forkserver, a worker) holds it, so its EOF says nothing about the sweep's exit
     err_path = tmp_path / "stderr.txt"
     with open(err_path, "w") as err_file:
-        proc = subprocess.Popen([sys.executable, "-m", "fedhub", "sweep", str(p), "--out",
-                                 str(out), "--workers", "1", "--no-progress"],
+        # SIGINT as a terminal has it: a job started with `&` by a non-interactive shell (a
+        # CI script, `make test &`) inherits it ignored, and a Python started so keeps it so
+        argv = [sys.executable, "-m", "fedhub", "sweep", str(p), "--out", str(out), "--workers",
+                "1", "--no-progress"]
+        reset = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                 "os.execv(sys.argv[1], sys.argv[1:])")
+        proc = subprocess.Popen([sys.executable, "-c", reset, *argv],
                                 start_new_session=True, stdout=subprocess.DEVNULL,
                                 stderr=err_file, env={**os.environ, "PYTHONFAULTHANDLER": "1"})
     try:
