@@ -52,6 +52,8 @@ def test_spec_expands_the_cartesian_product_with_seeds(tmp_path):
     ({"set": {"replay.kindd": "per"}}, "set.replay.kindd: not a config field"),
     ({"grid": {"protocol.b": [0]}}, "protocol.b"),            # a bad value: the trial's config
     ({"seeds": "0"}, "seeds: expected a non-empty list"),
+    ({"set": {"run.seed": 3}}, "set.run.seed: set by the sweep (use seeds:)"),
+    ({"set": {"runtime.mode": "process"}}, "its trials run in local mode in worker processes"),
     ({"base": "no_such_config"}, "base: 'no_such_config'"),
 ])
 def test_bad_spec_exits_2_naming_the_path(tmp_path, capsys, over, needle):

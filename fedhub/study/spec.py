@@ -156,8 +156,12 @@ def parse_spec(data: Any, path: Path, *, validate: bool = True) -> Spec:
 
                 hint = config.did_you_mean(str(key), [p for p, *_ in config.iter_fields()])
                 raise SpecError(f"{where}: {section}.{key}: not a config field{hint or ' (e.g. protocol.K)'}")
-            if key in ("run.seed", "runtime.mode"):
+            if key == "run.seed":
                 raise SpecError(f"{where}: {section}.{key}: set by the sweep (use seeds:)")
+            if key == "runtime.mode":
+                raise SpecError(f"{where}: {section}.{key}: set by the sweep (its trials run in "
+                                f"local mode in worker processes; `fedhub sweep --engine ray` "
+                                f"spreads them over a Ray cluster)")
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
             raise SpecError(f"{where}: grid.{key}: expected a non-empty list, got {values!r}")
