@@ -283,7 +283,9 @@ def _from_export(pt: Path) -> Policy:
         state = torch.load(pt, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a file that is not a state_dict
         raise PolicyError(f"{pt}: not a torch state_dict loadable with weights_only=True "
-                          f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+                          f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                          f"give a policy.pt written by `fedhub export`, a run dir or a "
+                          f"checkpoint dir") from None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise PolicyError(f"{pt}: expected a state_dict (name -> tensor)")
     params = {k: v.detach().cpu().numpy() for k, v in state.items()}
