@@ -43,8 +43,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"{d}: {f.get('rounds')} of {f.get('rounds_total')} rounds, {f.get('clusters')} "
               f"clusters, B = {f.get('budget')}; {log}; "
               f"{f.get('faults_injected')} faults injected, {f.get('actor_deaths')} deaths, "
-              f"{f.get('actor_restarts')} restarts; checkpoints {', '.join(f.get('checkpoints', []))}")
+              f"{f.get('actor_restarts')} restarts; checkpoints {_checkpoints(f.get('checkpoints', []))}")
         for p in rep.problems:
             print(f"  PROBLEM: {p}")
         print("OK" if rep.ok else f"BROKEN: {len(rep.problems)} problem(s)")
     return 0 if rep.ok else 1
+
+
+def _checkpoints(names: list[str]) -> str:
+    """`round-000299 (after round 300)`: folders count from 0, the rounds said from 1."""
+    from fedhub.journal import rundir
+
+    out = []
+    for name in names:
+        try:
+            out.append(f"{name} (after round {rundir.checkpoint_round(name) + 1})")
+        except ValueError:
+            out.append(name)
+    return ", ".join(out) or "none"
