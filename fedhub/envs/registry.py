@@ -176,9 +176,10 @@ def _import_path(path: str, field: str) -> Any:
     try:
         obj = _import_here_too(mod_name)
     except ImportError as exc:
-        raise WorldError(field, f"got {path!r}: cannot import {mod_name!r} ({exc}; the current "
-                         "folder was searched too); install the package that provides it or fix "
-                         "the path") from None
+        top = isinstance(exc, ModuleNotFoundError) and exc.name == mod_name.split(".")[0]
+        raise WorldError(field, f"got {path!r}: cannot import {mod_name!r} ({exc}"
+                         f"{'; the current folder was searched too' if top else ''}); install "
+                         f"the package that provides it or fix the path") from None
     for part in attr.split("."):
         if not hasattr(obj, part):
             raise WorldError(field, f"got {path!r}: module {mod_name!r} has no {attr!r}")
