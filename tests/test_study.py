@@ -149,6 +149,12 @@ def test_ctrl_c_stops_a_sweep_with_a_line_not_a_traceback_and_leaves_no_worker(t
             proc.wait(timeout=30)
             raise AssertionError("the sweep did not end after Ctrl-C:\n"
                                  + err_path.read_text()[-8000:]) from None
+    except BaseException:  # the whole group, whether or not the sweep itself is gone
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        raise
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
