@@ -203,8 +203,6 @@ def to_dict(cfg: BaseModel) -> dict:
     return cfg.model_dump(mode="json")
 
 
-
-
 #: The fields a resumed run may take from its session (`--rounds`, `--set runtime.mode=...`):
 #: how long it runs, how it checkpoints, how its actors run and what it logs. Every other field
 #: made the state it continues from (the seed, the world, the topology, the protocol, the

@@ -26,11 +26,11 @@ def check_env_section(env: EnvConfig) -> None:
             try:
                 envs.make_params(env.name, **env.params)
             except envs.ParamsError as exc:
-                hint = ""
-                if exc.key and exc.key not in envs.params_class(env.name).model_fields:
+                fields, hint = envs.params_class(env.name).model_fields, ""
+                if exc.key and exc.key not in fields:  # a near miss (a known key: a bad value)
                     from fedhub.config.describe import did_you_mean
 
-                    hint = did_you_mean(exc.key, envs.params_class(env.name).model_fields)
+                    hint = did_you_mean(exc.key, fields)
                 head, sep, rest = exc.reason.partition("; allowed")
                 raise RuleError(f"params.{exc.key}" if exc.key else "params",
                                 head + hint + sep + rest) from None

@@ -220,11 +220,11 @@ def verify(run_dir: str | os.PathLike) -> Report:
     elif summ is not None and not summ.get("stopped") and n != int(cfg.run.rounds):
         rep.problems.append(f"summary says finished, but {n} of {cfg.run.rounds} rounds have rows")
     rep.facts["experience_log"] = bool(cfg.replay.log_experience)
+    digest = config_mod.study_digest(cfg)
     if cfg.replay.log_experience:
         logs = {}
         for c in range(n_clusters):
-            logs[c] = _check_log(rep, c, rd.replay_dir(c), n, budget, ucr_rows,
-                                 config_mod.study_digest(cfg))
+            logs[c] = _check_log(rep, c, rd.replay_dir(c), n, budget, ucr_rows, digest)
         rep.facts["transitions"] = sum(x.get("transitions", 0) for x in logs.values())
         rep.facts["transitions_unique"] = sum(x.get("unique_ids", 0) for x in logs.values())
         rep.facts["transitions_duplicated"] = rep.facts["transitions"] - rep.facts["transitions_unique"]
@@ -238,7 +238,6 @@ def verify(run_dir: str | os.PathLike) -> Report:
     ck = []
     for cdir in rd.checkpoints():
         ck.append(cdir.name)
-    digest = config_mod.study_digest(cfg)
     for problem in rundir.damaged_globals(d, digest):  # incomplete, or made with another config
         rep.problems.append(problem.replace(f"{d}/", "", 1))
     rep.facts["checkpoints"] = ck

@@ -310,8 +310,8 @@ def resume_check(run_dir: PathLike, rounds_total: int, digest: str | None = None
     if rows_done < completed - 1:
         # A crash leaves at most the round in flight without rows: this is damage, or a state
         # copied in. Say which folders, and the newest one the rows do reach.
-        ahead = [d for d in global_folders(run_dir) if d.is_dir() and not check_manifest(d)
-                 and (global_round(d) or -1) > rows_done + 1]
+        rounds = {d: global_round(d) for d in global_folders(run_dir) if d.is_dir()}
+        ahead = [d for d, r in rounds.items() if r is not None and r > rows_done + 1]
         fits = newest_global(run_dir, digest, upto=rows_done + 1)
         names = ", ".join(str(d.relative_to(run_dir)) for d in ahead)
         hint = (f"; if those rows are what happened, move {names} out of the run dir and the "
