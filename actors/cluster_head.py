@@ -76,7 +76,7 @@ def request_digest(plan: dict, theta: dict, target: dict, eps: float, beta: floa
             a = np.ascontiguousarray(params[k])
             h.update(k.encode())
             h.update(str(a.dtype).encode() + str(a.shape).encode())
-            h.update(a.tobytes())
+            h.update(a.reshape(-1).view(np.uint8))  # the bytes of tobytes(), not copied
     h.update(np.asarray([eps, beta], np.float64).tobytes())
     return h.digest()
 

@@ -350,3 +350,39 @@ def test_the_builder_knows_the_spec_each_explorer_reports(tmp_path, world):
         reported = [rt.get(e.spec.remote(), timeout=10) for es in topo.explorers for e in es]
     # Assert: the spec the cluster heads and learners were built with is every explorer's
     assert reported and all(r == topo.spec for r in reported)
+
+
+def test_request_digest_hashes_every_byte_of_every_model_as_before():
+    """The idempotency key reads the arrays' memory without copying it; it is still the sha256
+    of their bytes (a digest stored before the change matches), and any one changed value, a
+    reshaped array or a changed ε gives another key."""
+    import hashlib
+
+    from fedhub.actors.cluster_head import request_digest
+
+    rng = np.random.default_rng(0)
+    theta = {"l0.weight": rng.standard_normal((4, 3)).astype(np.float32),
+             "l0.bias": np.arange(4, dtype=np.float32)[::2],  # not contiguous
+             "steps": np.asarray(7, np.int64)}  # 0-d
+    target = {k: np.array(v) for k, v in theta.items()}
+    plan = {"round": 3, "learners": [0, 2]}
+
+    h = hashlib.sha256(json.dumps(plan, sort_keys=True, default=str).encode())
+    for params in (theta, target):
+        for k in sorted(params):
+            a = np.ascontiguousarray(params[k])
+            h.update(k.encode())
+            h.update(str(a.dtype).encode() + str(a.shape).encode())
+            h.update(a.tobytes())
+    h.update(np.asarray([0.1, 0.4], np.float64).tobytes())
+    key = request_digest(plan, theta, target, 0.1, 0.4)
+    assert key == h.digest()
+
+    flipped = {k: np.array(v) for k, v in theta.items()}
+    flipped["l0.weight"][3, 2] = np.nextafter(flipped["l0.weight"][3, 2], np.float32(9))
+    reshaped = dict(theta, **{"l0.weight": theta["l0.weight"].reshape(3, 4)})
+    others = [request_digest(plan, flipped, target, 0.1, 0.4),
+              request_digest(plan, reshaped, target, 0.1, 0.4),
+              request_digest(plan, theta, target, 0.1 + 1e-12, 0.4),
+              request_digest(dict(plan, round=4), theta, target, 0.1, 0.4)]
+    assert key not in others and len(set(others)) == len(others)

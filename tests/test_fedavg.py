@@ -172,3 +172,24 @@ def test_zero_weight_excludes_an_update():
     avg = fedavg(updates, weights=[1.0, 0.0])
     # Assert
     np.testing.assert_array_equal(avg["l0.weight"], updates[0]["l0.weight"])
+
+
+def test_the_average_is_the_float64_weighted_sum_bit_for_bit():
+    """FedAvg's average is Σ w_k θ_k in float64 as `np.tensordot(w, θ, axes=1)` computes it,
+    then float32: bit for bit over random K, shapes (0-d parameters per update included)
+    and magnitudes, stacked and as a list."""
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        k = int(rng.integers(1, 70))
+        ups = {f"p{i}": (rng.standard_normal((k, *shape)) * 10.0 ** float(rng.integers(-3, 4)))
+               .astype(np.float32)
+               for i, shape in enumerate(tuple(int(x) for x in rng.integers(1, 40, size=int(n)))
+                                         for n in rng.integers(0, 3, size=3))}
+        w = rng.random(k)
+        ref = {key: np.tensordot(w / w.sum(), v.astype(np.float64), axes=1).astype(np.float32)
+               for key, v in ups.items()}
+        for got in (fedavg(ups, weights=w),
+                    fedavg([{key: v[i] for key, v in ups.items()} for i in range(k)], weights=w)):
+            for key in ups:
+                assert got[key].shape == ref[key].shape and got[key].dtype == np.float32
+                assert np.array_equal(got[key], ref[key]), key

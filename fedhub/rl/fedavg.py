@@ -103,7 +103,10 @@ def _average_stacked(updates: Mapping[str, np.ndarray], w: np.ndarray, labels: l
     out: Params = {}
     for key, arr in updates.items():
         arr = np.asarray(arr)
-        avg = np.tensordot(w, arr.astype(np.float64, copy=False), axes=1)
+        # np.dot of the weights and the [K, n] rows is what tensordot(w, arr, axes=1) calls,
+        # without its axis bookkeeping (~20 µs a parameter): the same BLAS call, the same floats.
+        flat = arr.astype(np.float64, copy=False).reshape(len(w), -1)
+        avg = np.dot(w, flat).reshape(arr.shape[1:])
         if not np.isfinite(avg).all():
             _reject_non_finite(key, arr, labels)
         out[key] = avg.astype(np.float32)

@@ -21,7 +21,10 @@ The trials are the smoke config (2 clusters × 8 UAVs); `--quick` runs 4 of 6 ro
   Learners' updates (target ≤ 0.10). The rest is start-up, evaluation, diagnostics, replay,
   FedAvg, messages and the run dir. Pooled over the cells run (`--quick`: 3 cells × 10 rounds;
   full: 6 cells × the spec's 30 rounds, the largest K = 64, b = 256 among them), each cell's
-  share is printed too. `--trial-only` runs just this part.
+  share is printed too. `--trial-only` runs just this part. The timing probes' own cost
+  (two thread-clock reads and a call per probed call, most of them per env step) is not the
+  trial's: it is measured on a no-op in the same run and taken out of the figures
+  (`probe_s`, and the share without that correction as `trial_overhead_share_raw`).
 Prints one JSON object as the last line.
 
     .venv/bin/python ops/bench/sweep.py [--quick] [--ray | --ray-only | --trial-only]
@@ -43,6 +46,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
 from fedhub.study import spec as spec_mod  # noqa: E402
@@ -125,9 +129,36 @@ FULL_CELLS = [(8, 8, "per"), (8, 256, "uniform"), (16, 32, "uniform"), (32, 64, 
               (64, 8, "per"), (64, 256, "uniform")]
 
 
+def _probe_cost(timed, part: dict, calls: dict, n: int = 20000, repeats: int = 7) -> tuple[float, float]:
+    """(CPU-s a probe adds per call in all, of which inside its own window) on a no-op.
+
+    A probed call costs the caller the probe's call, two thread-clock reads and its
+    bookkeeping; part of that falls inside the window the probe adds to its key. Both are
+    measured against the same no-op called bare (the median of `repeats` runs of `n` calls)."""
+    def noop(self, a, b):
+        return None
+
+    probed = timed(noop, "probe")
+    extra, inside = [], []
+    for _ in range(repeats):
+        part["probe"] = 0.0
+        c0 = time.thread_time()
+        for _ in range(n):
+            noop(None, None, None)
+        bare = time.thread_time() - c0
+        c0 = time.thread_time()
+        for _ in range(n):
+            probed(None, None, None)
+        wrapped = time.thread_time() - c0
+        extra.append(max(0.0, (wrapped - bare) / n))
+        inside.append(max(0.0, (part["probe"] - bare) / n))
+    part.pop("probe"), calls.pop("probe")
+    return float(np.median(extra)), float(np.median(inside))
+
+
 def trial_overhead(cells: list[tuple[int, int, str]], rounds: int | None) -> dict:
     """CPU time of paper_slice trials split into the study's compute and the rest (evaluation
-    and diagnostics shown apart)."""
+    and diagnostics shown apart), the timing probes' own cost taken out."""
     import functools
 
     from fedhub import envs
@@ -135,7 +166,9 @@ def trial_overhead(cells: list[tuple[int, int, str]], rounds: int | None) -> dic
     from fedhub.actors.explorer import Explorer
     from fedhub.rl import dqn
 
-    part = dict.fromkeys(("env", "update", "eval", "diag"), 0.0)
+    keys = ("env", "update", "eval", "diag")
+    part = dict.fromkeys(keys, 0.0)
+    calls = dict.fromkeys(keys, 0)
     hooks = [(Explorer, "_step", "env"), (dqn.BatchedLearner, "update", "update"),
              (envs, "evaluate", "eval"), (ClusterHead, "diagnose", "diag")]
     originals = [(owner, name, getattr(owner, name)) for owner, name, _ in hooks]
@@ -143,13 +176,15 @@ def trial_overhead(cells: list[tuple[int, int, str]], rounds: int | None) -> dic
     def timed(fn, key):
         @functools.wraps(fn)  # the runtime checks call signatures: keep the original's
         def wrapper(*a, **kw):
+            calls[key] = calls.get(key, 0) + 1
             c0 = time.thread_time()
             try:
                 return fn(*a, **kw)
             finally:
-                part[key] += time.thread_time() - c0
+                part[key] = part.get(key, 0.0) + time.thread_time() - c0
         return wrapper
 
+    probe_extra, probe_inside = _probe_cost(timed, part, calls)
     spec = spec_mod.load_spec(ROOT / "configs" / "sweeps" / "paper_slice.yaml")
     by_cell = {}
     for t in spec.trials():
@@ -159,33 +194,48 @@ def trial_overhead(cells: list[tuple[int, int, str]], rounds: int | None) -> dic
         setattr(owner, name, timed(getattr(owner, name), key))
     out: dict = {"cells": []}
     extra = [f"run.rounds={rounds}"] if rounds else []
-    sums = dict.fromkeys(("cpu", *part), 0.0)
+    sums = dict.fromkeys(("cpu", "cpu_raw", "study_raw", "probe", *keys), 0.0)
     try:
         with tempfile.TemporaryDirectory() as d:
-            first = by_cell[cells[0]]  # warm-up, as a worker that already ran a trial
-            sweep.execute_trial(first.base, [*first.overrides, "run.rounds=1"], f"{d}/warm")
+            # Warm-up: a worker that already ran a trial of this sweep (as every worker but
+            # for its first trial has), of the cheapest cell and the same rounds, so what a
+            # worker keeps per seed (the reference controllers' flights on the episodes of
+            # the last evaluation, `envs.evaluate`) is as in a sweep: flown once per worker.
+            first = by_cell[cells[0]]
+            sweep.execute_trial(first.base, [*first.overrides, *extra], f"{d}/warm")
             for i, cell in enumerate(cells):
                 t = by_cell[cell]
-                for k in part:
-                    part[k] = 0.0
+                for k in keys:
+                    part[k], calls[k] = 0.0, 0
                 c0 = time.thread_time()
                 res = sweep.execute_trial(t.base, [*t.overrides, *extra], f"{d}/t{i}")
-                cpu = time.thread_time() - c0
+                raw = time.thread_time() - c0
                 if res["status"] != "ok":
                     raise SystemExit(f"bench: trial {t.id} failed: {res.get('error')}")
-                sums["cpu"] += cpu
-                for k, v in part.items():
+                probe = sum(calls.values()) * probe_extra
+                cpu = raw - probe
+                # What a probe's window holds of the probe itself is not its key's either.
+                own = {k: max(0.0, part[k] - calls[k] * probe_inside) for k in keys}
+                for k, v in (("cpu", cpu), ("cpu_raw", raw), ("probe", probe),
+                             ("study_raw", part["env"] + part["update"]),
+                             *((k, own[k]) for k in keys)):
                     sums[k] += v
                 out["cells"].append({
                     "K": cell[0], "b": cell[1], "replay": cell[2], "cpu_s": round(cpu, 3),
-                    **{f"{k}_s": round(v, 3) for k, v in part.items()},
-                    "overhead_share": round(1 - (part["env"] + part["update"]) / cpu, 3)})
+                    **{f"{k}_s": round(v, 3) for k, v in own.items()},
+                    "probe_s": round(probe, 3), "probed_calls": sum(calls.values()),
+                    "overhead_share": round(1 - (own["env"] + own["update"]) / cpu, 3)})
     finally:
         for owner, name, fn in originals:
             setattr(owner, name, fn)
     out["trial_overhead_share"] = round(1 - (sums["env"] + sums["update"]) / sums["cpu"], 3)
+    # Without the correction (the figure as printed before the twelfth session): the probes'
+    # cost counted as the trial's, and what their windows hold of it as the study's.
+    out["trial_overhead_share_raw"] = round(1 - sums["study_raw"] / sums["cpu_raw"], 3)
     out["trial_eval_share"] = round(sums["eval"] / sums["cpu"], 3)
     out["trial_diag_share"] = round(sums["diag"] / sums["cpu"], 3)
+    out["probe_s"] = round(sums["probe"], 3)
+    out["probe_us_per_call"] = round(1e6 * probe_extra, 3)
     out["trial_rounds"] = int(spec_mod.trial_config(first.base, [*first.overrides, *extra]).run.rounds)
     return out
 
