@@ -186,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
                 f"already finished all {job.cfg.run.rounds} rounds")
         out(f"fedhub up: {job.run_dir} {what}; nothing to do (give --more N to train N rounds "
             f"further)")
-        return _verified(job.cfg, Path(job.run_dir), out)
+        return _verified(Path(job.run_dir), out)
     if job.resume and (args.rounds is not None or args.more is not None):
         _say_new_total(out, job)
     return run_job(job, args, out)
@@ -283,7 +283,7 @@ def run_job(job, args: argparse.Namespace, out: Output) -> int:
     from fedhub import envs
 
     out(end_lines(summary, run_dir, film=envs.is_builtin(cfg.env.name)))
-    return 0 if summary.get("stopped") else _verified(cfg, Path(run_dir), out)
+    return _verified(Path(run_dir), out, stopped=bool(summary.get("stopped")))
 
 
 def end_lines(summary: dict, run_dir: Path, film: bool = True) -> str:
@@ -301,17 +301,16 @@ def end_lines(summary: dict, run_dir: Path, film: bool = True) -> str:
     return "\n".join(lines)
 
 
-def _verified(cfg, run_dir: Path, out) -> int:
-    """A finished run exits 0 only if `fedhub verify` finds it sound (with the experience log;
-    without one there is nothing to check the rounds against)."""
-    if not cfg.replay.log_experience:
-        return 0
+def _verified(run_dir: Path, out, stopped: bool = False) -> int:
+    """A run that finished, or stopped on request, exits 0 only if `fedhub verify` finds its run
+    dir sound (with or without the experience log: what can be checked, is)."""
     from fedhub.tools import verify
 
     rep = verify.verify(run_dir)
     if rep.ok:
         return 0
-    out(f"fedhub up: the run finished but `fedhub verify` finds it BROKEN ({len(rep.problems)} "
+    what = "stopped" if stopped else "finished"
+    out(f"fedhub up: the run {what} but `fedhub verify` finds it BROKEN ({len(rep.problems)} "
         f"problem(s)):", err=True)
     for p in rep.problems[:20]:
         out(f"fedhub up:   {p}", err=True)

@@ -44,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
               f"clusters, B = {f.get('budget')}; {log}; "
               f"{f.get('faults_injected')} faults injected, {f.get('actor_deaths')} deaths, "
               f"{f.get('actor_restarts')} restarts; checkpoints {_checkpoints(f.get('checkpoints', []))}")
+        for name in f.get("ignored", []):
+            print(f"  note: {name} is not a checkpoint folder (round-<t>): ignored")
         for p in rep.problems:
             print(f"  PROBLEM: {p}")
         print("OK" if rep.ok else f"BROKEN: {len(rep.problems)} problem(s)")

@@ -127,13 +127,9 @@ def store_identity(config_digest: str, cluster: int) -> dict:
 def snapshots_in(directory: Path) -> list[tuple[int, Path]]:
     """The snapshot folders of a cluster's directory with their rounds (from their names), oldest
     first."""
-    out = []
-    for p in Path(directory).glob(rundir.SNAPSHOT_GLOB):
-        try:
-            out.append((int(p.name.split("-")[1].split(".")[0]), p))
-        except (IndexError, ValueError):
-            continue
-    return sorted(out)
+    found = [(rundir.numbered(p.name, rundir.SNAPSHOT_PREFIX), p)
+             for p in Path(directory).glob(rundir.SNAPSHOT_GLOB)]
+    return sorted((t, p) for t, p in found if t is not None)
 
 
 def _not_ours(rnd: int, path: Path, identity: dict) -> list[str]:

@@ -16,7 +16,8 @@ Whatever was killed or frozen during a run, its run dir must show:
 - every durable generation complete: each checkpoint, each `state/` generation and each
   cluster snapshot matches its manifest (sizes and sha256);
 - resumable: the run dir passes the same check the driver makes before `--resume`
-  (`rundir.resume_check`), and each log is of the format this version reads.
+  (`rundir.resume_check`), each log is of the format this version reads, and every folder
+  and file of it can be read and written (a folder that cannot be listed would look empty).
 
 `verify(run_dir)` returns a `Report`; the command prints it and exits 1 when anything is wrong.
 """
@@ -92,9 +93,11 @@ def _check_rows(rep: Report, rows: list[dict], n_clusters: int, budget: int) -> 
     if dup:
         rep.problems.append(f"metrics: rounds {dup[:10]} have more than one global row")
     if rounds != list(range(len(rounds))) and not dup:
-        rep.problems.append(f"metrics: global rows are not rounds 0..{len(rounds) - 1} in order "
+        rep.problems.append(f"metrics: global rows are not rounds 0..{max(rounds)} in order "
                             f"(first gap near round {next(i for i, t in enumerate(rounds) if t != i)})")
-    n = len(set(rounds))
+    # Rounds are counted to the last global row, so a lost row in the middle leaves a gap
+    # (named above and below), not a shift of every later round's checks.
+    n = max(rounds) + 1 if rounds else 0
     per_round: dict[int, list[dict]] = collections.defaultdict(list)
     for r in rows:
         if r.get("kind") == "cluster":
@@ -111,6 +114,10 @@ def _check_rows(rep: Report, rows: list[dict], n_clusters: int, budget: int) -> 
             if int(r["budget"]) != budget or int(r["budget_used"]) != budget:
                 bad_budget.append((t, int(r["cluster"]), int(r["budget_used"])))
             ucr_rows[(t, int(r["cluster"]))] = r.get("ucr")
+    missing = sorted(set(range(n)) - set(rounds))
+    if missing:
+        rep.problems.append(f"metrics: rounds {missing[:10]} have no global row")
+    _check_ranges(rep, rows)
     extra = sorted(t for t in per_round if t >= n)
     if extra:
         rep.problems.append(f"metrics: cluster rows for rounds {extra[:10]} without a global row")
@@ -119,6 +126,56 @@ def _check_rows(rep: Report, rows: list[dict], n_clusters: int, budget: int) -> 
                             f"{budget} (first: round {bad_budget[0][0]}, cluster {bad_budget[0][1]}, "
                             f"used {bad_budget[0][2]})")
     return n, ucr_rows
+
+
+#: Row fields that are shares (rates, ratios): null or within [0, 1].
+SHARES = {"global": ("success_rate", "random_baseline"), "cluster": ("ucr",)}
+
+
+def _check_ranges(rep: Report, rows: list[dict]) -> None:
+    """Shares within [0, 1] (a damaged digit shows as a success of 900 %)."""
+    bad = []
+    for r in rows:
+        for k in SHARES.get(r.get("kind"), ()):
+            v = r.get(k)
+            if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)
+                                  or not 0.0 <= v <= 1.0):
+                bad.append((r.get("kind"), r.get("round"), k, v))
+        refs = r.get("references") if r.get("kind") == "global" else None
+        for name, v in (refs.items() if isinstance(refs, dict) else ()):
+            if v is not None and (not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0):
+                bad.append(("global", r.get("round"), f"references.{name}", v))
+    if bad:
+        kind, rnd, k, v = bad[0]
+        rep.problems.append(f"metrics: {len(bad)} values outside [0, 1] (first: {kind} row of "
+                            f"round {rnd!r}: {k} = {str(v)[:40]})")
+
+
+def _check_against_state(rep: Report, rows: list[dict], d: Path, digest: str) -> None:
+    """The test success rates of the rows against the history the server committed with its
+    state (`evals`: round, success), for the rounds both hold."""
+    src = rundir.newest_global(d, digest)
+    if src is None:
+        return
+    try:
+        _theta, _target, state = rundir.read_global(src)
+    except rundir.RunDirError:
+        return  # named by damaged_globals
+    by_round = {r["round"]: r.get("success_rate") for r in rows if r.get("kind") == "global"}
+    off = []
+    for item in state.get("evals") or ():
+        try:
+            t, sr = int(item[0]), float(item[1])
+        except (TypeError, ValueError, IndexError):
+            continue
+        got = by_round.get(t, "absent")
+        if got != "absent" and (not isinstance(got, (int, float)) or abs(float(got) - sr) > 1e-12):
+            off.append((t, got, sr))
+    if off:
+        t, got, sr = off[0]
+        rep.problems.append(f"metrics: the success rate of {len(off)} evaluated rounds differs from "
+                            f"the server's committed history in {src.relative_to(d)} (first: "
+                            f"round {t}: rows {str(got)[:40]}, state {sr})")
 
 
 def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
@@ -195,6 +252,53 @@ def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
             "torn_tail_bytes": 0 if torn is None else size - torn}
 
 
+def _check_access(rep: Report, d: Path, limit: int = 10) -> None:
+    """Every folder of the run dir can be listed and written, every file read and written (a
+    resume reads and appends to them): what cannot is a problem, since the checks below would
+    pass over it unseen (a folder that cannot be listed looks empty) and a resume would fail.
+    Sockets and the lock file's holder aside, nothing is opened for writing."""
+    import stat
+
+    bad: list[str] = []
+
+    def note(path: str, what: str, exc: OSError | None = None) -> None:
+        why = f" ({exc.strerror})" if exc is not None and exc.strerror else ""
+        bad.append(f"{os.path.relpath(path, d) if path != str(d) else '.'}: {what}{why}")
+
+    def walk_error(exc: OSError) -> None:
+        note(exc.filename, "cannot be listed", exc)
+
+    for root, _dirs, files in os.walk(d, onerror=walk_error):
+        if not os.access(root, os.W_OK | os.X_OK):
+            note(root, "cannot be written (a resume adds files here)")
+        for name in files:
+            path = os.path.join(root, name)
+            try:
+                st = os.lstat(path)
+                if not stat.S_ISREG(st.st_mode):
+                    continue  # sockets, links of a live run
+                with open(path, "rb"):
+                    pass
+            except OSError as exc:
+                note(path, "cannot be read", exc)
+                continue
+            if not os.access(path, os.W_OK):
+                note(path, "cannot be written")
+    if bad:
+        more = f" (and {len(bad) - limit} more)" if len(bad) > limit else ""
+        rep.problems += [f"{b}: a resume would fail" for b in bad[:limit]]
+        if more:
+            rep.problems[-1] += more
+
+
+def _or_none(read):
+    """`read()`, or None when its file cannot be read (`_check_access` names it)."""
+    try:
+        return read()
+    except OSError:
+        return None
+
+
 def verify(run_dir: str | os.PathLike) -> Report:
     """Check every invariant of the run dir (see the module docstring)."""
     from fedhub import config as config_mod
@@ -211,16 +315,24 @@ def verify(run_dir: str | os.PathLike) -> Report:
         rep.problems.append(f"{rd.config_path}: {exc}")
         return rep
     n_clusters, budget = int(cfg.topology.clusters), int(cfg.protocol.budget)
-    rows = rd.rows()
+    _check_access(rep, d)
+    for name in (rundir.METRICS, rundir.DIAGNOSTICS, rundir.EVENTS):
+        bad = rundir.damaged_lines(d / name)
+        if bad:
+            line, offset = bad[0]
+            rep.problems.append(f"{name}: {len(bad)} damaged lines, not JSON objects (first: "
+                                f"line {line}, byte {offset}); what they held is lost")
+    rows = _or_none(rd.rows) or []
     n, ucr_rows = _check_rows(rep, rows, n_clusters, budget)
     rep.facts.update(rounds=n, rounds_total=int(cfg.run.rounds), clusters=n_clusters, budget=budget)
-    summ = rd.summary()
+    summ = _or_none(rd.summary)
     if summ is None and rd.summary_path.exists():
         rep.problems.append(f"{rd.summary_path}: not a readable summary (damaged?)")
     elif summ is not None and not summ.get("stopped") and n != int(cfg.run.rounds):
         rep.problems.append(f"summary says finished, but {n} of {cfg.run.rounds} rounds have rows")
     rep.facts["experience_log"] = bool(cfg.replay.log_experience)
     digest = config_mod.study_digest(cfg)
+    _check_against_state(rep, _readable_rows(Report(str(d)), rows), d, digest)
     if cfg.replay.log_experience:
         logs = {}
         for c in range(n_clusters):
@@ -235,9 +347,9 @@ def verify(run_dir: str | os.PathLike) -> Report:
         # which is the config's choice, not a fault of the run.
         rep.facts.update(transitions=None, transitions_unique=None, transitions_duplicated=None,
                          transitions_lost=None, damaged_records=None)
-    ck = []
-    for cdir in rd.checkpoints():
-        ck.append(cdir.name)
+    ck = [cdir.name for cdir in rd.checkpoints()]
+    # Copies such as `round-000007.bak` are no checkpoints: every reader ignores them.
+    rep.facts["ignored"] = [str(p.relative_to(d)) for p in rundir.stray_checkpoints(d)]
     for problem in rundir.damaged_globals(d, digest):  # incomplete, or made with another config
         rep.problems.append(problem.replace(f"{d}/", "", 1))
     rep.facts["checkpoints"] = ck
@@ -248,7 +360,7 @@ def verify(run_dir: str | os.PathLike) -> Report:
                                      else str(Path(point["source"]).relative_to(d)))
     except rundir.RunDirError as exc:
         rep.problems.append(f"not resumable: {exc}")
-    events = rd.events()
+    events = _or_none(rd.events) or []
     kinds = collections.Counter(e.get("kind") for e in events)
     rep.facts["faults_injected"] = kinds.get("fault_injected", 0)
     rep.facts["actor_deaths"] = kinds.get("actor_died", 0)

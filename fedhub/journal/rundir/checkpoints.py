@@ -23,12 +23,16 @@ from fedhub.journal.rundir.rows import (
     STATE,
     PathLike,
     RunDirError,
+    numbered,
 )
 
 #: Generations of `state/` kept: the current one and the one before it.
 STATE_KEPT = 2
 
 # ---- checkpoints ----------------------------------------------------------------------------
+
+#: A checkpoint folder is `checkpoints/round-<t>` (t 0-based, six digits or more).
+CHECKPOINT_PREFIX = "round-"
 
 #: The Byzantine faults in force (`fedhub up --chaos byzantine=...`, `fedhub chaos RUN_DIR
 #: byzantine`): read by the cluster heads and the server at the start of every round.
@@ -40,12 +44,15 @@ def checkpoints_dir(run_dir: PathLike) -> Path:
 
 
 def checkpoint_dir(run_dir: PathLike, t: int) -> Path:
-    return checkpoints_dir(run_dir) / f"round-{int(t):06d}"
+    return checkpoints_dir(run_dir) / f"{CHECKPOINT_PREFIX}{int(t):06d}"
 
 
 def checkpoint_round(d: PathLike) -> int:
-    """The (0-based) round a checkpoint folder `round-<t>` holds."""
-    return int(Path(d).name[len("round-"):])
+    """The (0-based) round a checkpoint folder `round-<t>` holds (ValueError for another name)."""
+    t = numbered(Path(d).name, CHECKPOINT_PREFIX)
+    if t is None:
+        raise ValueError(f"{d}: not a checkpoint folder name (round-<t>)")
+    return t
 
 
 def replay_dir(run_dir: PathLike, cluster: int) -> Path:
@@ -244,8 +251,21 @@ def _read_group(d: PathLike, prefix: str) -> dict:
 
 
 def list_checkpoints(run_dir: PathLike) -> list[Path]:
-    """The checkpoint folders of a run, oldest first."""
-    return sorted(checkpoints_dir(run_dir).glob("round-*"))
+    """The checkpoint folders of a run, oldest first (only `round-<t>` names: a copy such as
+    `round-000007.bak` is no checkpoint; `stray_checkpoints` names them)."""
+    found = [(numbered(p.name, CHECKPOINT_PREFIX), p)
+             for p in checkpoints_dir(run_dir).glob(f"{CHECKPOINT_PREFIX}*")]
+    return [p for t, p in sorted((t, p) for t, p in found if t is not None)]
+
+
+def stray_checkpoints(run_dir: PathLike) -> list[Path]:
+    """Entries of `checkpoints/` that are not checkpoint folders (ignored by every reader)."""
+    try:
+        entries = list(checkpoints_dir(run_dir).iterdir())
+    except OSError:  # none, or it cannot be listed (`fedhub verify` names that itself)
+        return []
+    return sorted(p for p in entries if not p.name.startswith(".") and p.name != LATEST
+                  and not (p.is_dir() and numbered(p.name, CHECKPOINT_PREFIX) is not None))
 
 
 def latest_checkpoint(run_dir: PathLike) -> Path | None:

@@ -112,9 +112,48 @@ def truncate_rows(path: PathLike, before_round: int) -> None:
     path = Path(path)
     if not path.exists():
         return
-    kept = [line for line, row in _lines(path.read_bytes())
-            if row is not None and int_or(row.get("round"), -1) < before_round]
+    data = path.read_bytes()
+    torn = _torn_tail(data)
+    # A damaged line before the end stays where it is (its round cannot be read, and what it
+    # held is lost): `damaged_lines` and `fedhub verify` go on naming it.
+    kept = [line for line, row in _lines(data[:torn])
+            if row is None or int_or(row.get("round"), -1) < before_round]
     atomic_write_bytes(path, b"".join(line + b"\n" for line in kept), thing="rows")
+
+
+def _torn_tail(data: bytes) -> int:
+    """Where the complete lines of a JSON-lines file end: a last line without its newline
+    that is no JSON object is a write cut short (a crash), not damage."""
+    if data.endswith(b"\n") or not data:
+        return len(data)
+    start = data.rfind(b"\n") + 1
+    try:
+        obj = json.loads(data[start:])
+    except ValueError:
+        obj = None
+    return len(data) if isinstance(obj, dict) else start
+
+
+def damaged_lines(path: PathLike) -> list[tuple[int, int]]:
+    """(line number from 1, byte offset) of every line of a JSON-lines file that is not a JSON
+    object, a torn last line (`_torn_tail`) aside. A missing or unreadable file: [] (that it
+    cannot be read is for the caller to say)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return []
+    out, offset = [], 0
+    end = _torn_tail(data)
+    for i, line in enumerate(data[:end].split(b"\n")):
+        if line.strip():
+            try:
+                ok = isinstance(json.loads(line), dict)
+            except ValueError:
+                ok = False
+            if not ok:
+                out.append((i + 1, offset))
+        offset += len(line) + 1
+    return out
 
 
 # ---- reading --------------------------------------------------------------------------------

@@ -137,7 +137,9 @@ class RunDir:
 
     def snapshots(self, cluster: int) -> list[Path]:
         """Cluster `cluster`'s replay snapshots, oldest first."""
-        return sorted(self.replay_dir(cluster).glob(names.SNAPSHOT_GLOB))
+        found = [(names.numbered(p.name, names.SNAPSHOT_PREFIX), p)
+                 for p in self.replay_dir(cluster).glob(names.SNAPSHOT_GLOB)]
+        return [p for t, p in sorted((t, p) for t, p in found if t is not None)]
 
     def clusters(self) -> list[int]:
         """The clusters that have a replay folder, in numeric order."""

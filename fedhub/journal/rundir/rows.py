@@ -36,7 +36,8 @@ MANIFEST = generations.MANIFEST  # named by the commit protocol, which writes ev
 #: what a restarted server and `--resume` continue from.
 STATE = "state"
 EXPERIENCE_LOG = "experience.log"  # in replay/c<c>/ (fedhub.journal.explog's format)
-SNAPSHOT_GLOB = "snapshot-*"       # in replay/c<c>/: `snapshot_name(t)`, a folder generation
+SNAPSHOT_PREFIX = "snapshot-"
+SNAPSHOT_GLOB = SNAPSHOT_PREFIX + "*"       # in replay/c<c>/: `snapshot_name(t)`, a folder generation
 SNAPSHOT_NPZ = "buffer.npz"        # the buffer's arrays inside a snapshot folder
 LOCK = ".lock"
 
@@ -50,10 +51,17 @@ STALE = "stale"
 PathLike = str | os.PathLike
 
 
+def numbered(name: str, prefix: str) -> int | None:
+    """t of a folder name `<prefix><t>` (digits only, as `snapshot_name` and the checkpoints'
+    names write it), else None: a copy such as `round-000007.bak` is not round 7."""
+    rest = name[len(prefix):] if name.startswith(prefix) else ""
+    return int(rest) if rest.isascii() and rest.isdigit() else None
+
+
 def snapshot_name(t: int) -> str:
     """The folder name of a cluster's replay snapshot after round t (a generation with a
     manifest; `SNAPSHOT_NPZ` inside)."""
-    return f"snapshot-{int(t):06d}"
+    return f"{SNAPSHOT_PREFIX}{int(t):06d}"
 
 
 class RunDirError(RuntimeError):
