@@ -8,6 +8,7 @@ import stat
 import subprocess
 import sys
 import textwrap
+import time
 
 import pytest
 
@@ -210,3 +211,104 @@ def test_a_handle_naming_an_address_outside_the_run_is_refused(system, tmp_path)
     stray = ActorHandle("c0", c.address, "this:Counter")
     assert rt.get(stray.add.remote(1), timeout=10) == 3
     assert "this" not in _sys.modules
+
+
+BIG_SENDER = textwrap.dedent("""
+    import sys, numpy as np, zmq
+    sup, size = sys.argv[1], int(sys.argv[2])
+    ctx = zmq.Context()
+    p = ctx.socket(zmq.PUSH); p.linger = 5000; p.connect(sup)
+    p.send(np.zeros(size, np.uint8), copy=False)  # zero-copy: the sender stays small
+    p.close(5000)
+    ctx.term()
+""")
+
+
+def _rss_mb(field: str = "VmRSS") -> float:
+    with open("/proc/self/status") as f:
+        return next(int(x.split()[1]) for x in f if x.startswith(f"{field}:")) / 1024
+
+
+def _reset_peak_rss() -> None:
+    """Start VmHWM (the peak resident size) afresh from now (Linux >= 4.0), else skip."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pytest.skip("cannot reset the peak resident size here (/proc/self/clear_refs)")
+
+
+def test_an_oversized_supervisor_message_is_dropped_before_it_is_read(system):
+    # The supervisor (a thread of this process) must not take in what no actor ever sends: a
+    # 256 MiB message from outside is dropped by libzmq (its peer disconnected), unread.
+    import msgpack
+    import zmq
+
+    h = system.spawn(Counter, name="c0", args=(1,))
+    custom = system.subscribe("custom_ok")
+    _reset_peak_rss()
+    before = _rss_mb()
+    size = 256 << 20
+    # Execute
+    res = subprocess.run([sys.executable, "-c", BIG_SENDER, system.supervisor_address, str(size)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.linger = 2000
+    push.connect(system.supervisor_address)
+    try:
+        push.send(system.token + msgpack.packb({"kind": "event", "event": {"kind": "custom_ok"}}))
+        # Assert: a message of the run still arrives, the actor serves, the memory never held it
+        custom.wait_for("custom_ok", timeout=20)
+    finally:
+        push.close(2000)
+        ctx.term()
+        custom.close()
+    assert rt.get(h.add.remote(1), timeout=10) == 2
+    assert _rss_mb("VmHWM") - before < 64, (before, _rss_mb("VmHWM"))
+
+
+FLOODER = textwrap.dedent("""
+    import sys, time, zmq
+    sup, seconds = sys.argv[1], float(sys.argv[2])
+    ctx = zmq.Context()
+    p = ctx.socket(zmq.PUSH); p.linger = 0; p.sndhwm = 100000; p.connect(sup)
+    print("flooding", flush=True)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        for _ in range(1000):
+            p.send(b"12345678")
+    print("done", flush=True)
+    p.close(0)
+    ctx.term()
+""")
+
+
+def test_a_flood_of_supervisor_messages_does_not_hide_a_death(system):
+    # Messages from outside are refused one by one; while they pour in, the supervisor still
+    # watches its actors' processes: a SIGKILLed actor is seen to have died of it (its exit),
+    # not much later by the liveness check, and while the flood is still going.
+    import signal
+
+    h = system.spawn(Counter, name="c0", args=(1,))
+    died = system.subscribe("actor_died")
+    pid = system.actors()[0]["pid"]
+    floods = [subprocess.Popen([sys.executable, "-c", FLOODER, system.supervisor_address, "20"],
+                               stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    try:
+        for f in floods:
+            assert f.stdout.readline().strip() == "flooding"
+        time.sleep(1.0)  # the flood under way
+        # Execute
+        os.kill(pid, signal.SIGKILL)
+        ev = died.wait_for("actor_died", timeout=15, name="c0")
+        # Assert
+        assert all(f.poll() is None for f in floods), "the flood ended before the death was seen"
+        assert "SIGKILL" in ev["reason"] and "heartbeat" not in ev["reason"], ev
+    finally:
+        for f in floods:
+            f.kill()
+            f.wait(10)
+        died.close()
+    assert rt.get(h.add.remote(1), timeout=30) == 2  # restarted, serving

@@ -210,6 +210,7 @@ class ActorServer:
             self.reject(what)
             self.reply_error(ident, None, "MessageTooLarge", what)
             return
+        head = frames[1] = bytes(head)  # within max_header: small
         if not _is_call_header(head):
             self.reject("envelope does not start with v and kind='call'")
             self.reply_error(ident, None, "ProtocolError", "an actor accepts only calls: the "
@@ -277,15 +278,17 @@ class ActorServer:
         if len(frames) < 2:
             self.reject("message without a header frame")
             return False
+        head = frames[1]
+        buf = head.buffer if hasattr(head, "buffer") else memoryview(head)  # not copied yet
         token = self.token
-        if not token:
-            return True
-        if not _authenticated(frames[1], token):
+        if token and not _authenticated(buf, token):
             self.reject("call without this run's token (not from the run)")
             self.reply_error(frames[0], None, protocol.UNAUTHENTICATED,
                              "this actor serves only its own run (call without the run's token)")
             return False
-        frames[1] = frames[1][len(token):]
+        # The header without the token, still a view: copied out (`handle`) only once its size
+        # is known to be within the limit.
+        frames[1] = buf[len(token):] if token else buf
         return True
 
     def _bad_args(self, msg: protocol.Call) -> bool:
@@ -337,7 +340,7 @@ class ActorServer:
                 continue
             except zmq.ZMQError:  # a routing id without a body: nothing to answer
                 continue
-            frames = [ident, head.bytes]  # identity, header (copied out: small)
+            frames = [ident, head]  # identity, header (copied out once admitted: `_admit`)
             more = head.more
             while more:  # array frames: zero-copy; past the cap drained, not kept
                 f = router.recv(copy=False)

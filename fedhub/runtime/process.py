@@ -39,7 +39,7 @@ from fedhub.runtime.errors import SpawnError
 from fedhub.runtime.handle import ActorHandle
 from fedhub.runtime.keys import load_keys
 from fedhub.runtime.procs import kill_pid
-from fedhub.runtime.supervisor import Supervision
+from fedhub.runtime.supervisor import MAX_MESSAGE_BYTES, Supervision
 from fedhub.runtime.system import ActorRecord, Restart, System
 
 _IPC_MAX = 107  # sun_path is 108 bytes, NUL included
@@ -155,6 +155,7 @@ class ProcessSystem(Supervision, System):
         self.events_address = f"ipc://{self.sock_dir}/_events"
         self._pull = self.ctx.socket(zmq.PULL)
         self._pull.linger = 0
+        self._pull.maxmsgsize = MAX_MESSAGE_BYTES
         self._pull.bind(self.supervisor_address)
         self._pub = self.ctx.socket(zmq.PUB)
         self._pub.linger = 0

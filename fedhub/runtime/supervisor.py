@@ -17,6 +17,14 @@ from fedhub.runtime.errors import SupervisorError
 from fedhub.runtime.procs import kill_pid, proc_state
 from fedhub.runtime.system import ActorRecord
 
+#: Messages the supervisor thread takes off its socket in one pass before it looks at deaths
+#: and liveness again.
+MESSAGES_PER_PASS = 256
+#: The largest message the supervisor's socket accepts (libzmq drops the connection of a peer
+#: that sends more, before anything is read): events, heartbeats and start-up reports are
+#: small, a start failure's traceback the largest.
+MAX_MESSAGE_BYTES = 1 << 20
+
 
 def describe_exit(code: int | None) -> str:
     if code is None:
@@ -93,8 +101,13 @@ class Supervision:
             stop = False
             for sock, _ in ready:
                 if sock is self._pull:
-                    while self._pull.get(zmq.EVENTS) & zmq.POLLIN:
-                        self._on_message(self._pull.recv())
+                    # At most a batch a pass: a flood of messages (anyone's: unauthenticated
+                    # ones are refused one by one) must not keep the deaths and the liveness
+                    # check below waiting.
+                    for _ in range(MESSAGES_PER_PASS):
+                        if not self._pull.get(zmq.EVENTS) & zmq.POLLIN:
+                            break
+                        self._on_message(self._pull.recv(copy=False).buffer)
                 elif sock == self._wake_r.fileno():
                     try:
                         stop = b"q" in self._wake_r.recv(4096)
