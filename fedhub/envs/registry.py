@@ -24,6 +24,7 @@ import json
 import math
 import os
 import re
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -169,21 +170,64 @@ def _import_here_too(mod_name: str):
             raise
 
 
+def describe_failure(exc: BaseException) -> str:
+    """An exception raised by a world's own code, in words, with where it was raised."""
+    if isinstance(exc, SystemExit):
+        what = (f"it exited (SystemExit({exc.code!r}), what sys.exit() raises); a world must "
+                "raise an exception, not end the process")
+    else:
+        what = f"{type(exc).__name__}: {exc}"
+    if not isinstance(exc, SyntaxError):  # a SyntaxError's text names its file and line
+        frames = traceback.extract_tb(exc.__traceback__)
+        if frames:
+            what += f" (at {frames[-1].filename}:{frames[-1].lineno})"
+    return what
+
+
+class WorldCode:
+    """`with WorldCode(field, doing, fix):` around a world's own code (its import, factory,
+    spaces, steps): what it raises becomes a `WorldError` on `field` saying that `doing` failed,
+    why, and `fix`. SystemExit too: a world that calls `sys.exit(0)` must not end `fedhub
+    validate` or `fedhub up` with that exit status as if all went well. A KeyboardInterrupt
+    passes (it cannot be told from the user's Ctrl-C), and so does a WorldError (it already says
+    what is wrong). `exits_only`: convert only what is not an `Exception` (SystemExit and kin),
+    for code where an ordinary exception is already a loud error and may come from fedhub's
+    own bookkeeping around the world's calls. Reusable (an adapter keeps one per call)."""
+
+    def __init__(self, field: str, doing: str, fix: str = "", exits_only: bool = False):
+        self.field, self.doing, self.fix, self.exits_only = field, doing, fix, exits_only
+
+    def __enter__(self) -> WorldCode:
+        return self
+
+    def __exit__(self, kind, exc, tb) -> bool:
+        if exc is None or isinstance(exc, (KeyboardInterrupt, WorldError)):
+            return False
+        if self.exits_only and isinstance(exc, Exception):
+            return False
+        raise WorldError(self.field, f"{self.doing} failed: {describe_failure(exc)}"
+                         f"{'; ' + self.fix if self.fix else ''}") from exc
+
+
 def _import_path(path: str, field: str) -> Any:
     mod_name, _, attr = path.partition(":")
     if not mod_name or not attr:
         raise WorldError(field, f"got {path!r}: an import path is 'package.module:name'")
-    try:
-        obj = _import_here_too(mod_name)
-    except ImportError as exc:
-        top = isinstance(exc, ModuleNotFoundError) and exc.name == mod_name.split(".")[0]
-        raise WorldError(field, f"got {path!r}: cannot import {mod_name!r} ({exc}"
-                         f"{'; the current folder was searched too' if top else ''}); install "
-                         f"the package that provides it or fix the path") from None
-    for part in attr.split("."):
-        if not hasattr(obj, part):
-            raise WorldError(field, f"got {path!r}: module {mod_name!r} has no {attr!r}")
-        obj = getattr(obj, part)
+    with WorldCode(field, f"got {path!r}: importing {mod_name!r}",
+                   "fix the module so that importing it succeeds"):
+        try:
+            obj = _import_here_too(mod_name)
+        except ImportError as exc:
+            top = isinstance(exc, ModuleNotFoundError) and exc.name == mod_name.split(".")[0]
+            raise WorldError(field, f"got {path!r}: cannot import {mod_name!r} ({exc}"
+                             f"{'; the current folder was searched too' if top else ''}); "
+                             "install the package that provides it or fix the path") from None
+    with WorldCode(field, f"got {path!r}: looking up {attr!r} in {mod_name!r}",
+                   "fix the module or the path"):
+        for part in attr.split("."):
+            if not hasattr(obj, part):
+                raise WorldError(field, f"got {path!r}: module {mod_name!r} has no {attr!r}")
+            obj = getattr(obj, part)
     return obj
 
 
@@ -216,11 +260,9 @@ def factory_of(name: str) -> Callable:
                 f"unknown env {name!r}; allowed: a built-in ({', '.join(BUILTIN)}), an import path "
                 f"'package.module:factory', or a name in the {ENTRY_POINT_GROUP!r} entry-point "
                 f"group (installed: {entry_point_names() or 'none'})"))
-        try:
+        with WorldCode("name", f"entry point {name!r} ({eps[0].value}): loading it",
+                       "fix the package that registers it"):
             fn = eps[0].load()
-        except Exception as exc:  # noqa: BLE001 - a broken plug-in is reported, not raised raw
-            raise WorldError("name", f"entry point {name!r} ({eps[0].value}) fails to load: "
-                             f"{type(exc).__name__}: {exc}") from None
     if not callable(fn):
         raise WorldError("name", f"{name!r} is {type(fn).__name__}, not a callable returning an env")
     return fn
@@ -235,13 +277,17 @@ def build_env(name: str, params: dict) -> tuple[Any, Callable]:
         raise WorldError("params", f"{name} does not take {sorted(params)}: {exc}") from None
     except ValueError:  # no signature (a builtin): let the call tell
         pass
-    try:
-        env = fn(**params)
-    except (TypeError, ValueError, KeyError) as exc:
-        raise WorldError("params", f"{name}(**{params!r}) failed: {type(exc).__name__}: {exc}") from None
-    except Exception as exc:  # noqa: BLE001 - gymnasium raises its own error types for bad ids
-        raise WorldError("params", f"{name}(**{params!r}) failed: {type(exc).__name__}: {exc}") from None
-    return env, fn
+    return call_factory(name, fn, params), fn
+
+
+def call_factory(name: str, fn: Callable, params: dict) -> Any:
+    """`fn(**params)`, every env a world's factory makes (the probe and each copy): whatever it
+    raises, SystemExit included, is a WorldError on `env.params` (on `env.name` when there are
+    no params to blame)."""
+    call = f"{name}({', '.join(f'{k}={v!r}' for k, v in params.items())})"
+    with WorldCode("params" if params else "name", call,
+                   "fix the factory or env.params" if params else "fix the factory"):
+        return fn(**params)
 
 
 def adapter_for(env: Any, name: str):
@@ -267,6 +313,17 @@ def adapter_for(env: Any, name: str):
                      "gymnasium.Env or a pettingzoo.ParallelEnv")
 
 
+def close_quietly(env: Any) -> None:
+    """`env.close()`, whatever it raises (SystemExit too) but Ctrl-C: closing must not mask the
+    real answer or end a finished run."""
+    try:
+        env.close()
+    except KeyboardInterrupt:
+        raise
+    except BaseException:  # noqa: BLE001 - see the docstring
+        pass
+
+
 @dataclass(frozen=True)
 class Spec:
     """What a world looks like from outside: spaces, agents per instance, its adapter."""
@@ -289,13 +346,14 @@ def _spec_cached(name: str, key: str) -> Spec:
     opts = WorldOptions.from_config(world, fn)
     try:
         cls = adapter_for(env, name)
-        obs_dim, n_actions, m = cls.inspect(env, name)
-        success = Success.for_env(opts.success, env).describe()
+        with WorldCode("name", f"{name}: reading the env's spaces",
+                       "the env needs observation_space and action_space (Gymnasium), or "
+                       "possible_agents and observation_space(agent) / action_space(agent) "
+                       "(PettingZoo)"):
+            obs_dim, n_actions, m = cls.inspect(env, name)
+            success = Success.for_env(opts.success, env).describe()
     finally:
-        try:
-            env.close()
-        except Exception:  # noqa: BLE001 - closing a probe env must not mask the real answer
-            pass
+        close_quietly(env)
     return Spec(obs_dim, n_actions, m, cls.kind, success)
 
 
@@ -316,7 +374,8 @@ def make_vec(name: str, n_envs: int, n_uavs: int, seed: int | None, auto_reset: 
     env, fn = build_env(name, params)
     opts = WorldOptions.from_config(world, fn)
     cls = adapter_for(env, name)
-    return cls(name, lambda: fn(**params), env, n_envs, n_uavs, seed, auto_reset, opts, params)
+    return cls(name, lambda: call_factory(name, fn, params), env, n_envs, n_uavs, seed, auto_reset,
+               opts, params)
 
 
 def key_indicator(name: str, columns: dict, stage: str, world: dict | None) -> np.ndarray:

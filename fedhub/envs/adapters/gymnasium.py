@@ -32,41 +32,23 @@ class GymnasiumVec(AdapterVec):
         self.n_actions, self._start = action_count(first_env.action_space, self.name)
         self.envs = [first_env] + [make_env() for _ in range(self.n_agents - 1)]
 
-    def _reset_slot(self, i: int, seed: int | None) -> None:
+    def _restart(self, i: int, seed: int | None) -> None:
         o, _ = self.envs[i].reset(seed=seed)
-        self._obs[i] = self._encode(o)
         self._begin(i, self._new_episode())
+        self._put(i, self._encode, o)
 
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        """A fresh episode in every slot (slot i seeded from (seed, i)); obs [n_agents, obs_dim]."""
-        self._next_episode = 0
-        for i, s in enumerate(self._seeds(self.n_agents, seed)):
-            self._reset_slot(i, s)
-        return self._obs.copy()
-
-    def step(self, actions):
-        actions = self._check_actions(actions)
-        A = self.n_agents
-        active = self.running.copy()
-        reward = np.zeros(A)
-        term = np.zeros(A, dtype=bool)
-        trunc = np.zeros(A, dtype=bool)
+    def _step_units(self, actions, active, reward, term, trunc) -> list[int]:
         done = []
         for i in np.flatnonzero(active):
             o, r, te, tr, info = self.envs[i].step(int(actions[i]) + self._start)
-            self._obs[i] = self._encode(o)
+            self._t[i] += 1
+            self._put(i, self._encode, o)
+            r = self._reward(r, i)
             reward[i] = r
             self._ret[i] += r
-            self._t[i] += 1
             tr = tr or self._t[i] >= self.max_episode_steps
             term[i], trunc[i] = bool(te), bool(tr)
             if te or tr:
                 self._finish(i, bool(te), bool(tr), info)
                 done.append(i)
-        next_obs = self._obs.copy()
-        res = self._result(next_obs, reward, term, trunc, active)
-        if self.auto_reset and done:
-            for i in done:
-                self._reset_slot(i, None)
-            res = res._replace(obs=self._obs.copy())
-        return res
+        return done

@@ -10,8 +10,6 @@ the same n for every agent.
 
 from __future__ import annotations
 
-import numpy as np
-
 from fedhub.envs.adapters.base import AdapterVec, action_count, obs_encoder
 from fedhub.envs.registry import WorldError
 
@@ -49,12 +47,10 @@ class PettingZooVec(AdapterVec):
         self._index = {a: j for j, a in enumerate(self.agents)}
         self.envs = [first_env] + [make_env() for _ in range(self.n_agents // m - 1)]
 
-    def _put(self, slot: int, j: int, o) -> None:
-        v = self._enc[j](o)
-        self._obs[slot, :len(v)] = v
-        self._obs[slot, len(v):] = 0.0
+    def _slot_name(self, slot: int) -> str:
+        return f"agent {self.agents[slot % self.m]!r} (UAV slot {slot})"
 
-    def _reset_copy(self, c: int, seed: int | None) -> None:
+    def _restart(self, c: int, seed: int | None) -> None:
         env = self.envs[c]
         obs, _ = env.reset(seed=seed)
         ep = self._new_episode()
@@ -62,26 +58,13 @@ class PettingZooVec(AdapterVec):
         self.running[base:base + self.m] = False
         for a in env.agents:
             j = self._index[a]
-            self._put(base + j, j, obs[a])
             self._begin(base + j, ep)
+            self._put(base + j, self._enc[j], obs[a])
         if not env.agents:
             raise WorldError("name", f"{self.name}: reset() left no agents to act")
 
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        """A fresh episode in every copy (copy c seeded from (seed, c)); obs [n_agents, obs_dim]."""
-        self._next_episode = 0
-        self._obs[...] = 0.0
-        for c, s in enumerate(self._seeds(len(self.envs), seed)):
-            self._reset_copy(c, s)
-        return self._obs.copy()
-
-    def step(self, actions):
-        actions = self._check_actions(actions)
-        A, m = self.n_agents, self.m
-        active = self.running.copy()
-        reward = np.zeros(A)
-        term = np.zeros(A, dtype=bool)
-        trunc = np.zeros(A, dtype=bool)
+    def _step_units(self, actions, active, reward, term, trunc) -> list[int]:
+        m = self.m
         ended = []
         for c, env in enumerate(self.envs):
             base = c * m
@@ -94,12 +77,12 @@ class PettingZooVec(AdapterVec):
             for a in acting:
                 j = self._index[a]
                 s = base + j
+                self._t[s] += 1
                 if a in obs:
-                    self._put(s, j, obs[a])
-                r = float(rew.get(a, 0.0))
+                    self._put(s, self._enc[j], obs[a])
+                r = self._reward(rew.get(a, 0.0), s)
                 reward[s] = r
                 self._ret[s] += r
-                self._t[s] += 1
                 t_, u_ = bool(te.get(a, False)), bool(tr.get(a, False))
                 u_ = u_ or bool(self._t[s] >= self.max_episode_steps)
                 if a not in still and not (t_ or u_):
@@ -109,10 +92,4 @@ class PettingZooVec(AdapterVec):
                     self._finish(s, t_, u_, infos.get(a, {}))
             if not self.running[base:base + m].any():
                 ended.append(c)
-        next_obs = self._obs.copy()
-        res = self._result(next_obs, reward, term, trunc, active)
-        if self.auto_reset and ended:
-            for c in ended:
-                self._reset_copy(c, None)
-            res = res._replace(obs=self._obs.copy())
-        return res
+        return ended
