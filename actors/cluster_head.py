@@ -110,7 +110,8 @@ class ClusterHead:
         store_dir = rundir.replay_dir(run_dir, self.cluster) if run_dir else None
         self.store = experience.ExperienceStore(
             make_buffer, store_dir, fsync=r.log_fsync, log=r.log_experience,
-            identity=experience.store_identity(study_digest(self.cfg), self.cluster))
+            identity=experience.store_identity(rundir.identity(study_digest(self.cfg), run_dir),
+                                               self.cluster))
         info = self.store.open()
         if info.get("last_round", -1) >= 0 or info.get("pending") is not None:
             with contextlib.suppress(RuntimeError):  # no runtime system: a bare object (tests)

@@ -72,8 +72,8 @@ class GlobalServer:
         # This incarnation's fencing token: cluster heads refuse calls from an older one. Wall
         # clock nanoseconds, so a later incarnation (a restart, a resume) always has a larger one.
         self.epoch = time.time_ns()
-        # What made this run's state: a folder of another config is not restored (the digest).
-        self.config_digest = study_digest(self.cfg)
+        # What made this run's state: a folder of another run or config is not restored.
+        self.config_digest = rundir.identity(study_digest(self.cfg), run_dir)
         if run_dir is not None:
             src = rundir.newest_global(run_dir, self.config_digest)
             if src is not None:

@@ -230,7 +230,7 @@ def _summary_garbage(d):
 def _config_seed_edited(d):
     p = d / rundir.CONFIG
     p.write_text(p.read_text().replace("seed: 7", "seed: 6", 1))  # one bit: '7' -> '6'
-    return "made with another config"
+    return "made by another run or config"
 
 
 def _config_emptied(d):
@@ -291,7 +291,7 @@ def test_a_config_edited_under_its_state_is_refused_before_any_actor_starts(fini
     _config_seed_edited(d)
     edited = config.load(d / rundir.CONFIG)
     # Execute / Assert: the resume names the mismatch instead of failing in the server
-    with pytest.raises(driver.RunError, match="made with another config"):
+    with pytest.raises(driver.RunError, match="made by another run or config"):
         driver.train(edited.model_copy(update={"run": edited.run.model_copy(
             update={"rounds": 6})}), d, resume=True)
 

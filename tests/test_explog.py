@@ -145,6 +145,26 @@ def test_a_damaged_file_magic_is_named_and_every_record_kept(tmp_path):
     assert [r.round for r in explog.read_records(p)] == [0, 0, 1, 1, 2]
 
 
+@pytest.mark.parametrize("zeroed", [24, 40, 4096])  # the first header; a dead sector
+def test_a_bad_magic_and_more_damage_after_it_resync_on_the_next_record(tmp_path, zeroed):
+    p = tmp_path / "m.log"
+    with explog.ExperienceLog(p, fsync=False) as log:
+        for t in range(4):
+            log.append(explog.COLLECTED, t, _rows(t, 40))
+            log.append(explog.COMMITTED, t, {"indices": np.arange(4)})
+    offsets = [r.offset for r in explog.read_records(p)]
+    data = bytearray(p.read_bytes())
+    data[:zeroed] = bytes(zeroed)
+    p.write_bytes(bytes(data))
+    # Execute
+    kept, damage, _torn = explog.read_log(p)
+    # Assert: one damage from byte 0 to the first record that holds; every record after it kept
+    first = min(o for o in offsets if o >= zeroed)
+    assert [r.offset for r in kept] == [o for o in offsets if o >= first]
+    assert len(damage) == 1 and (damage[0].offset, damage[0].end) == (0, first)
+    assert "file magic is damaged" in str(damage[0])
+
+
 def test_a_bad_magic_without_a_record_after_it_is_not_a_log(tmp_path):
     p = tmp_path / "bad.log"
     p.write_bytes(b"NOTALOG!" + bytes(64))

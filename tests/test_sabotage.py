@@ -29,9 +29,9 @@ def _fedhub(*args: str, timeout: float = 180, prefix: tuple[str, ...] = ()) -> s
                           timeout=timeout, cwd=ROOT)
 
 
-def _made(root: Path, name: str, *sets: str) -> Path:
+def _made(root: Path, name: str, *sets: str, rounds: int = ROUNDS) -> Path:
     d = root / name
-    res = _fedhub("up", str(SMOKE), "--mode", "local", "--no-tui", "--rounds", str(ROUNDS),
+    res = _fedhub("up", str(SMOKE), "--mode", "local", "--no-tui", "--rounds", str(rounds),
                   "--run-dir", str(d), *(x for s in sets for x in ("--set", s)))
     assert res.returncode == 0, res.stderr
     return d
@@ -40,7 +40,9 @@ def _made(root: Path, name: str, *sets: str) -> Path:
 @pytest.fixture(scope="module")
 def made(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("sabotage")
-    return {"log": _made(root, "log"), "nolog": _made(root, "nolog", "replay.log_experience=false")}
+    return {"log": _made(root, "log"), "nolog": _made(root, "nolog", "replay.log_experience=false"),
+            # the same config as "log", one round more: the same digest, another run
+            "twin": _made(root, "twin", rounds=ROUNDS + 1)}
 
 
 @pytest.fixture
@@ -205,3 +207,77 @@ def test_the_verify_json_names_what_was_ignored(run):
     out = json.loads(res.stdout)
     assert res.returncode == 0 and out["ok"]
     assert out["ignored"] == ["checkpoints/notes.txt"]
+
+
+# ---- identity: another run of the same config is another run ------------------------------------
+
+
+def test_state_and_snapshots_of_a_twin_run_are_not_taken_as_the_runs_own(run, made):
+    from fedhub.journal import experience
+
+    d, twin = run(), made["twin"]
+    assert rundir.run_id(d) != rundir.run_id(twin) and rundir.run_id(d)
+    t = ROUNDS - 2  # a round both runs checkpointed and snapshotted, with different bytes
+    ours = rundir.checkpoint_dir(d, t)
+    assert (ours / rundir.GLOBAL_NPZ).read_bytes() != (rundir.checkpoint_dir(twin, t)
+                                                      / rundir.GLOBAL_NPZ).read_bytes()
+    shutil.rmtree(d / rundir.STATE)
+    for ck in rundir.list_checkpoints(d):
+        shutil.rmtree(ck)
+    shutil.copytree(rundir.checkpoint_dir(twin, t), ours)
+    for c in (0, 1):
+        for _r, snap in experience.snapshots_in(rundir.replay_dir(d, c)):
+            shutil.rmtree(snap)
+        name = rundir.snapshot_name(t)
+        shutil.copytree(rundir.replay_dir(twin, c) / name, rundir.replay_dir(d, c) / name)
+    # Execute
+    rep = verify.verify(d)
+    res = _resume(d, "--more", "1")
+    # Assert: named as another run's, never restored
+    assert not rep.ok
+    assert any(p.startswith(f"checkpoints/{ours.name}: made by another run") for p in rep.problems)
+    assert sum(p.startswith("replay/c") and "made by another run" in p for p in rep.problems) == 2
+    assert res.returncode != 0
+    assert not any(e.get("resumed_from") for e in rundir.RunDir(d).events("run_started")[1:])
+
+
+def test_a_lost_run_id_is_named_and_its_state_not_taken(run):
+    d = run()
+    rid = rundir.run_id(d)
+    (d / rundir.RUN_ID).unlink()
+    # Execute
+    rep = verify.verify(d)
+    # Assert: named, with the id the state carries (restoring the file heals it)
+    assert any("run-id: missing" in p and rid in p for p in rep.problems), rep.problems
+    (d / rundir.RUN_ID).write_text(rid + "\n")
+    assert verify.verify(d).ok
+
+
+def test_a_run_dir_from_before_run_ids_still_resumes(run):
+    # Made before run dirs had ids: its state carries the config digest alone.
+    import json as _json
+
+    from fedhub import config as config_mod
+    from fedhub.journal import generations
+
+    d = run()
+    rid = rundir.run_id(d)
+    (d / rundir.RUN_ID).unlink()
+    for f in d.rglob("*.json"):
+        text = f.read_text()
+        if rid in text:
+            f.write_text(text.replace(f"-{rid}", ""))
+    for folder in {m.parent for m in d.rglob(rundir.MANIFEST)}:  # re-seal what was edited
+        man = _json.loads((folder / rundir.MANIFEST).read_text())
+        names = [n for n in man.get("files", {}) if (folder / n).exists()]
+        generations.commit_file(folder / rundir.MANIFEST, generations.manifest_of(
+            folder, names, {k: v for k, v in man.items() if k != "files"}), thing="manifest")
+    digest = config_mod.study_digest(rundir.RunDir(d).config())
+    assert rundir.identity(digest, d) == digest
+    # Execute
+    rep = verify.verify(d)
+    res = _resume(d, "--more", "1")
+    # Assert: the old run goes on, and gets no id half-way (its state has none)
+    assert rep.ok, rep.problems
+    assert res.returncode == 0, res.stderr
+    assert rundir.run_id(d) is None and verify.verify(d).ok

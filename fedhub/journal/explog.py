@@ -181,14 +181,19 @@ def _items(path: Path) -> Iterator[tuple]:
                     f"{path}: an experience log of format 1 (written by an older fedhub, without "
                     f"header checksums); this version reads format 2: finish that run with the "
                     f"version that started it, or start a new run")
+            off = len(MAGIC)
             if head != MAGIC:
                 # A damaged magic in front of records that hold is damage, not another file: the
-                # first record's header (with its own CRC) must follow at once.
-                if size < len(MAGIC) + _HEADER.size or _parse_header(buf, len(MAGIC)) is None:
-                    raise LogFormatError(f"{path}: not an experience log (bad file magic)")
-                yield ("damage", Damage(str(path), 0, len(MAGIC),
-                                        f"{bytes(head)!r} where {MAGIC!r} belongs"))
-            off = len(MAGIC)
+                # log goes on at the first record header whose own CRC holds (at once, or after
+                # more damage: a zeroed sector). A file without any is not a log of this format.
+                off = _resync(buf, len(MAGIC), size)
+                if off >= size:
+                    raise LogFormatError(f"{path}: not an experience log (bad file magic, and no "
+                                         f"record header that holds after it)")
+                more = (f"; bytes {len(MAGIC)}-{off - 1} hold no record that holds either"
+                        if off > len(MAGIC) else "")
+                yield ("damage", Damage(str(path), 0, off,
+                                        f"{bytes(head)!r} where {MAGIC!r} belongs{more}"))
             while off < size:
                 if off + _HEADER.size > size:
                     yield ("torn", off)  # a short header: the last append was cut

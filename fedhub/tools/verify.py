@@ -291,6 +291,13 @@ def _check_access(rep: Report, d: Path, limit: int = 10) -> None:
             rep.problems[-1] += more
 
 
+def _stored_digest(folder: Path) -> str | None:
+    """The identity a global-model folder's server state carries, if it can be read."""
+    state = rundir.read_json(folder / rundir.GLOBAL_STATE) if folder.is_dir() else None
+    got = state.get("config_digest") if isinstance(state, dict) else None
+    return got if isinstance(got, str) else None
+
+
 def _or_none(read):
     """`read()`, or None when its file cannot be read (`_check_access` names it)."""
     try:
@@ -332,6 +339,14 @@ def verify(run_dir: str | os.PathLike) -> Report:
         rep.problems.append(f"summary says finished, but {n} of {cfg.run.rounds} rounds have rows")
     rep.facts["experience_log"] = bool(cfg.replay.log_experience)
     digest = config_mod.study_digest(cfg)
+    try:
+        why = rundir.lost_id(d, [x for x in (_stored_digest(g) for g in rundir.global_folders(d))
+                                 if x], digest)
+        if why:
+            rep.problems.append(why)
+        digest = rundir.identity(digest, d)
+    except rundir.RunDirError as exc:
+        rep.problems.append(str(exc))
     _check_against_state(rep, _readable_rows(Report(str(d)), rows), d, digest)
     if cfg.replay.log_experience:
         logs = {}

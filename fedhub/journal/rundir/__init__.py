@@ -103,6 +103,13 @@ from fedhub.journal.rundir.fsrules import (
     release_space,
     reserve_space,
 )
+from fedhub.journal.rundir.identity import (
+    RUN_ID,
+    ensure_run_id,
+    identity,
+    lost_id,
+    run_id,
+)
 from fedhub.journal.rundir.lock import (
     RunDirLock,
     RunDirLocked,
@@ -150,6 +157,11 @@ from fedhub.journal.rundir.rows import (
 )
 
 __all__ = [
+    "RUN_ID",
+    "ensure_run_id",
+    "identity",
+    "lost_id",
+    "run_id",
     "DIR_MODE",
     "FILE_MODE",
     "RESERVE",

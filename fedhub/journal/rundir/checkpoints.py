@@ -173,16 +173,16 @@ def global_folders(run_dir: PathLike) -> list[Path]:
 
 def _foreign(d: Path, digest: str | None) -> str | None:
     """Why a complete global-model folder is not this run's (its server state names another
-    config digest, `fedhub.config.study_digest`), or None. A folder without one (written before
-    digests were kept) is taken as the run's."""
+    identity, `rundir.identity`: the config digest and the run's id), or None. A folder without
+    one (written before digests were kept) is taken as the run's."""
     if digest is None:
         return None
     state = read_json(d / GLOBAL_STATE)
     theirs = state.get("config_digest") if isinstance(state, dict) else None
     if theirs is None or theirs == digest:
         return None
-    return (f"made with another config (digest {theirs}; the run's {CONFIG} gives {digest}): "
-            f"copied from another run, or {CONFIG} was edited")
+    return (f"made by another run or config (identity {theirs}; this run's is {digest}: its "
+            f"{CONFIG}'s digest and its run-id): copied from another run, or {CONFIG} was edited")
 
 
 def newest_global(run_dir: PathLike, digest: str | None = None,
