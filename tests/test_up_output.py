@@ -237,3 +237,40 @@ def test_the_end_lines_offer_a_film_only_of_a_world_render_draws(tmp_path):
     assert "fedhub render" in up.end_lines(summary, tmp_path, film=True)
     assert "fedhub render" not in up.end_lines(summary, tmp_path, film=False)
     assert "fedhub plot" in up.end_lines(summary, tmp_path, film=False)
+
+
+def test_the_end_lines_quote_the_run_dir_and_offer_the_resume_after_a_stop(tmp_path):
+    import shlex
+
+    from fedhub.commands import up
+
+    d = tmp_path / "a b"
+    stopped = up.end_lines({"rounds": 2, "stopped": True, "last_checkpoint": 1}, d)
+    finished = up.end_lines({"rounds": 2, "last_checkpoint": 1}, d)
+    failed = up.end_lines({"rounds": 2, "stopped": True, "error": "x", "last_checkpoint": 1}, d)
+    assert f"go on with: fedhub up --resume {shlex.quote(str(d))}" in stopped
+    assert "--resume" not in finished and "--resume" not in failed
+    plot = next(x for x in finished.splitlines() if "fedhub plot" in x)
+    assert shlex.split(plot.split("next: ", 1)[1].split(" · ")[0]) == ["fedhub", "plot", str(d)]
+
+
+@pytest.mark.parametrize("name", ["../elsewhere", "a/b", "/tmp/x", ".", ".."])
+def test_a_run_name_is_one_folder_name(tmp_path, name):
+    from fedhub import config
+
+    with pytest.raises(config.ConfigError, match="is not a folder name"):
+        config.load(SMOKE, [f"run.name={name}"])
+    assert config.load(SMOKE, ["run.name=a b-c_1"]).run.name == "a b-c_1"  # control
+
+
+def test_one_stop_request_is_said_once(tmp_path, start):
+    run_dir = tmp_path / "run"
+    p = start(fedhub_up(run_dir, "--rounds", "500"), stdout=subprocess.PIPE,
+              stderr=subprocess.PIPE)
+    read_until(p.stdout, "round ")
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=TIMEOUT)
+    assert p.returncode == 0, err
+    said = [x for x in err.decode().splitlines() if "finishing" in x]
+    assert len(said) == 1, err
+    assert "go on with: fedhub up --resume" in out.decode()

@@ -249,6 +249,7 @@ def run_job(job, args: argparse.Namespace, out: Output) -> int:
             live["session"].mark_stopping(msg)
         elif monitor is None:
             out(f"fedhub up: {msg}", err=True)
+        stop.said = stop.count()  # said here: the driver does not say it again
 
     trackers = tracking.from_config(cfg, run_dir)
     # SIGHUP: the terminal closed; stop as gracefully as for Ctrl-C (its output is dropped).
@@ -289,14 +290,19 @@ def run_job(job, args: argparse.Namespace, out: Output) -> int:
 def end_lines(summary: dict, run_dir: Path, film: bool = True) -> str:
     """The summary once, then where to look next: the figures and (`film`: a built-in world,
     which `fedhub render` draws) a film of the policy."""
+    import shlex
+
     from fedhub.monitor.widgets import summary_text
 
     lines = [f"fedhub up: {summary_text(summary)} · {run_dir / rundir.SUMMARY}"]
+    q = shlex.quote(str(run_dir))  # the hints are commands to paste: a name with a space too
+    if summary.get("stopped") and not summary.get("error"):
+        lines.append(f"fedhub up: stopped on request; go on with: fedhub up --resume {q}")
     if summary.get("last_checkpoint") is not None:
-        nxt = f"fedhub up: next: fedhub plot {run_dir}"
+        nxt = f"fedhub up: next: fedhub plot {q}"
         if film:
-            nxt += (f" · a film of the policy: fedhub render --policy {run_dir} --out "
-                    f"{run_dir / 'figures' / 'episode.gif'}")
+            nxt += (f" · a film of the policy: fedhub render --policy {q} --out "
+                    f"{shlex.quote(str(run_dir / 'figures' / 'episode.gif'))}")
         lines.append(nxt)
     return "\n".join(lines)
 

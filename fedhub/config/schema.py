@@ -50,6 +50,17 @@ class RunConfig(Section):
     runs_root: str = "runs"
     """parent directory of run dirs when --run-dir is not given"""
 
+    @field_validator("name")
+    @classmethod
+    def _one_folder_name(cls, v: str) -> str:
+        # The run dir is <runs_root>/<name>: a name is one folder name, never a path that
+        # leads elsewhere ("../x", "/tmp/x", "a/b").
+        if v in (".", "..") or any(c in v for c in "/\\\0") or len(v) > 200:
+            raise RuleError("", f"{v[:60]!r} is not a folder name: the run dir is runs/<name>; give "
+                             "a name without '/', '\\' or NUL, not '.' or '..', at most 200 "
+                             "characters (or --run-dir PATH for a run dir elsewhere)")
+        return v
+
 
 #: The EnvConfig fields that are a third-party world's options (`fedhub.envs.registry.WorldOptions`).
 WORLD_OPTIONS = ("success", "kappa", "energy_per_step_j", "max_episode_steps")

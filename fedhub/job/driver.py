@@ -82,7 +82,8 @@ def resume_point(cfg: config_mod.Config, run_dir: str | os.PathLike) -> dict:
     if refused:
         raise RunError(f"cannot resume {str(run_dir)!r} {refused}")
     try:
-        return rundir.resume_check(run_dir, cfg.run.rounds, config_mod.study_digest(cfg))
+        return rundir.resume_check(run_dir, cfg.run.rounds,
+                                   rundir.identity(config_mod.study_digest(cfg), run_dir))
     except rundir.RunDirError as exc:
         raise RunError(str(exc)) from None
 
@@ -193,6 +194,7 @@ class Driver:
         """The run dir before the actors start: its config (on resume too: this session's
         overrides, e.g. more rounds, become the run's), and what a resume carries over."""
         rundir.atomic_write_text(self.run_dir / rundir.CONFIG, config_mod.dump(self.cfg))
+        rundir.ensure_run_id(self.run_dir)  # before anything durable: what it makes carries it
         rundir.checkpoints_dir(self.run_dir).mkdir(exist_ok=True)
         if self.point is None:
             return
@@ -466,7 +468,8 @@ def _wait_round(rt, fut, stop: StopSignal, timeout: float, log) -> dict | None:
     deadline = time.monotonic() + timeout
     told = stop.count()
     if told >= 2:
-        log("second stop request: abandoning the round")
+        if stop.said < 2:
+            log("second stop request: abandoning the round")
         return None
     while True:
         ready, _ = rt.wait([fut], timeout=0.2, num_returns=1)
@@ -474,10 +477,13 @@ def _wait_round(rt, fut, stop: StopSignal, timeout: float, log) -> dict | None:
             return rt.get(fut, timeout=1.0)
         n = stop.count()
         if n >= 2:
-            log("second stop request: abandoning the round")
+            if stop.said < 2:
+                log("second stop request: abandoning the round")
             return None
         if n == 1 and told == 0:
             told = 1
-            log("stop requested: finishing this round, then checkpointing (again to abandon it)")
+            if stop.said < 1:
+                log("stop requested: finishing this round, then checkpointing (again to "
+                    "abandon it)")
         if time.monotonic() > deadline:
             raise rt.GetTimeout(f"round did not finish within {timeout:.0f}s")

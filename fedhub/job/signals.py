@@ -17,6 +17,9 @@ class StopSignal:
     def __init__(self, *events: threading.Event):
         self._n = 0
         self.events = list(events)
+        #: How many requests the requester has already told the user about (the driver says
+        #: the rest, so each is said once).
+        self.said = 0
 
     def request(self) -> None:
         self._n += 1
