@@ -170,3 +170,29 @@ def test_missing_wandb_package_exits_2_before_the_run_dir(tmp_path, monkeypatch,
                    "--run-dir", str(run_dir)])
     assert rc == 2 and "pip install 'fedhub[wandb]'" in capsys.readouterr().err
     assert not run_dir.exists()
+
+
+def test_wandb_without_a_login_exits_2_before_the_run_dir(tmp_path, monkeypatch, capsys):
+    # Online mode, no key, no netrc entry, no `wandb offline` setting: wandb would refuse only
+    # once the actors run; the config check says it first.
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("NETRC", str(tmp_path / "netrc"))
+    monkeypatch.chdir(tmp_path)
+    for var in ("WANDB_MODE", "WANDB_API_KEY", "WANDB_BASE_URL"):
+        monkeypatch.delenv(var, raising=False)
+    run_dir = tmp_path / "run"
+    rc = cli.main(["up", str(SMOKE), "--mode", "local", "--no-tui", "--set", "logging.wandb=true",
+                   "--run-dir", str(run_dir)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "wandb login" in err and "WANDB_MODE=offline" in err, err
+    assert not run_dir.exists()
+    # Control: each way wandb can log counts as a login
+    from fedhub.job import tracking
+
+    (tmp_path / "netrc").write_text("machine api.wandb.ai login user password k\n")
+    assert tracking.wandb_can_log()
+    (tmp_path / "netrc").unlink()
+    assert not tracking.wandb_can_log()
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    assert tracking.wandb_can_log()

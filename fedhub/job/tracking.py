@@ -214,6 +214,37 @@ _WANDB_MISSING = ("logging.wandb needs the wandb package: pip install 'fedhub[wa
                   "install wandb), or turn it off with --set logging.wandb=false")
 
 
+_WANDB_NO_LOGIN = ("logging.wandb: no W&B login here (no WANDB_API_KEY, no netrc entry for its "
+                   "host): run `wandb login`, or log offline with WANDB_MODE=offline (`wandb sync` "
+                   "uploads it later), or turn it off with --set logging.wandb=false")
+
+
+def wandb_can_log() -> bool:
+    """Can wandb.init start without asking for a key? Offline or disabled modes need none; online
+    needs WANDB_API_KEY or the netrc entry `wandb login` writes (checked before any actor starts:
+    wandb itself says so only once the run has begun)."""
+    import netrc
+    from urllib.parse import urlparse
+
+    if os.environ.get("WANDB_MODE", "").strip().lower() in ("offline", "disabled", "dryrun"):
+        return True
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    for settings in (Path.home() / ".config" / "wandb" / "settings", Path("wandb") / "settings"):
+        try:
+            text = settings.read_text()
+        except OSError:
+            continue
+        if any(line.replace(" ", "").lower() in ("mode=offline", "mode=disabled")
+               for line in text.splitlines()):
+            return True  # `wandb offline` / `wandb disabled`
+    host = urlparse(os.environ.get("WANDB_BASE_URL") or "https://api.wandb.ai").hostname
+    try:
+        return netrc.netrc(os.environ.get("NETRC")).authenticators(host or "") is not None
+    except (OSError, netrc.NetrcParseError):
+        return False
+
+
 @register("wandb")
 class WandbTracker:
     """A W&B run per session, files under RUN_DIR/wandb/ (project `fedhub`, the run's name, the
@@ -231,6 +262,8 @@ class WandbTracker:
             import wandb  # noqa: F401
         except ImportError:
             raise TrackingError(_WANDB_MISSING) from None
+        if not wandb_can_log():
+            raise TrackingError(_WANDB_NO_LOGIN)
 
     def _open(self) -> None:
         import wandb
