@@ -281,3 +281,30 @@ def test_a_run_dir_from_before_run_ids_still_resumes(run):
     assert rep.ok, rep.problems
     assert res.returncode == 0, res.stderr
     assert rundir.run_id(d) is None and verify.verify(d).ok
+
+
+# ---- a log cut short behind an intact snapshot ---------------------------------------------
+
+
+def test_a_log_cut_short_goes_on_from_the_newer_snapshot_and_says_what_is_lost(run):
+    from fedhub.journal import experience, explog
+
+    d = run()
+    log = rundir.replay_dir(d, 0) / rundir.EXPERIENCE_LOG
+    snap, _p = experience.snapshots_in(rundir.replay_dir(d, 0))[-1]
+    assert snap == ROUNDS - 1  # the final round's snapshot: the cut loses that round alone
+    cut_at = next(r.offset for r in explog.read_records(log) if r.round == snap)
+    with open(log, "r+b") as f:
+        f.truncate(cut_at)  # the log ends after round snap - 1; the snapshot holds round snap
+    # Execute
+    before = verify.verify(d)
+    res = _resume(d, "--more", "1")
+    # Assert: the resume goes on from the snapshot (it used to refuse every round for ever),
+    # the cut round named as lost by the event and by verify, and the exit code says broken
+    assert any(f"round {snap} has no collected record" in p for p in before.problems), before.problems
+    assert res.returncode == 1 and "finds it BROKEN" in res.stderr, res.stderr
+    assert rundir.RunDir(d).summary()["rounds"] == ROUNDS + 1
+    said = [e for e in rundir.RunDir(d).events("log_damaged") if e["cluster"] == 0]
+    assert said and any(rundir.snapshot_name(snap) in x for x in said[-1]["damage"])
+    after = verify.verify(d)
+    assert after.facts["transitions_lost"] == after.facts["budget"]  # round snap's, no more

@@ -227,8 +227,18 @@ class ExperienceStore:
         if upto is not None:
             committed = {t for t in committed if t <= upto}
         last = max(committed) if committed else -1
-        snap = self._load_snapshot(last)
+        # The newest complete snapshot the rebuild may use: one after the log's last commit too,
+        # when the log lost its end (cut short, or not yet on disk when the machine went down:
+        # replay.log_fsync off) while the snapshot, committed whole, survived. The buffer goes
+        # on from it; the log's records of those rounds are lost, and said so.
+        snap = self._load_snapshot(upto)
         start = snap if snap is not None else -1
+        cut = list(range(last + 1, start + 1))
+        if cut:
+            damage = [*damage, f"{self.dir / LOG_NAME}: rounds {cut[0]}-{cut[-1]} are missing from "
+                      f"the log (cut short?) but held by {rundir.snapshot_name(start)}: the buffer "
+                      f"goes on from it; the log's records of those rounds are lost"]
+            last = start
         by_round = {r.round: r for r in rounds}
         replayed, lost, prio_lost = 0, [], []
         remap: np.ndarray | None = None  # logged slot -> rebuilt slot, once a round is lost

@@ -218,10 +218,14 @@ def _check_log(rep: Report, c: int, directory: Path, n_rounds: int, budget: int,
     if dup_ids:
         rep.problems.append(f"replay/c{c}: {dup_ids} transitions logged twice (same episode_id, slot, t)")
     named = {(d.kind, d.round) for d in damage if d.round is not None}  # problems above already
-    for t in range(n_rounds):
-        for kind in (explog.COLLECTED, explog.COMMITTED):
-            if (kind, t) not in seen and (kind, t) not in named:
-                rep.problems.append(f"replay/c{c}: round {t} has no {explog.KIND_NAMES[kind]} record")
+    for kind in (explog.COLLECTED, explog.COMMITTED):
+        missing = [t for t in range(n_rounds) if (kind, t) not in seen and (kind, t) not in named]
+        if missing:
+            which = (f"round {missing[0]}" if len(missing) == 1 else
+                     f"rounds {missing[0]}-{missing[-1]}" if missing[-1] - missing[0] == len(missing) - 1
+                     else f"rounds {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+            rep.problems.append(f"replay/c{c}: {which} {'has' if len(missing) == 1 else 'have'} no "
+                                f"{explog.KIND_NAMES[kind]} record")
     ucr_bad = []
     for r in records:
         if r.kind != explog.COMMITTED or r.round >= n_rounds:
