@@ -138,11 +138,18 @@ def test_runs_of_different_worlds_are_not_averaged(tmp_path, capsys):
                      str(tmp_path / "f")]) == 0
 
 
-def test_the_film_hint_is_only_for_worlds_render_draws(tmp_path, capsys):
+def test_the_film_hint_is_only_for_worlds_render_draws(tmp_path, capsys, monkeypatch):
+    from fedhub.tools import policies
+
     write_metrics(tmp_path / "a")
     write_metrics(tmp_path / "c")
     _world(tmp_path / "a", "env: {name: pd_chem}\n")
     _world(tmp_path / "c", "env: {name: 'gymnasium:make', params: {id: CartPole-v1}}\n")
+    # These scripted runs have no checkpoint, which `fedhub render --policy` needs: no hint
+    # (a real run's hint: tests/test_cli_polish.py); given one, only a built-in world has it
+    assert cli.main(["plot", str(tmp_path / "a")]) == 0
+    assert "fedhub render" not in capsys.readouterr().err
+    monkeypatch.setattr(policies, "checkpoint_dir", lambda run_dir, round=None: run_dir)
     assert cli.main(["plot", str(tmp_path / "a")]) == 0
     assert "fedhub render" in capsys.readouterr().err
     assert cli.main(["plot", str(tmp_path / "c")]) == 0

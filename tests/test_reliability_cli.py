@@ -96,7 +96,8 @@ def test_chaos_command_kills_a_cluster_head_of_a_live_run(tmp_path, start_up):
     rc = p.wait(180)
     # Assert: the command said what it killed; the fault is an event with its source, and the
     # victim's death and restart follow it; the run finished and is sound
-    assert typo.returncode == 1 and "the run has no actor of that name" in typo.stderr, typo
+    # (a name the run has no actor of is a bad argument: exit 2; "no live actor" is exit 1)
+    assert typo.returncode == 2 and "the run has no actor of that name" in typo.stderr, typo
     assert "cluster-head-c0" in typo.stderr  # the names it has
     assert out.returncode == 0, out.stderr
     assert "fedhub chaos: kill cluster-head-c" in out.stdout

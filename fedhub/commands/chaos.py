@@ -51,6 +51,19 @@ def run(args: argparse.Namespace) -> int:
     if args.count is not None and args.count < 1:
         print("fedhub chaos: --count must be >= 1", file=sys.stderr)
         return 2
+    from fedhub.tools.policies import PolicyError, check_seed
+
+    try:
+        check_seed(args.seed)
+    except PolicyError as exc:
+        print(f"fedhub chaos: {exc}", file=sys.stderr)
+        return 2
+    known = _names(d)
+    if known and args.target not in (*chaos.ROLES, "all", *known):
+        # A name the run never had is a mistake in the command (exit 2), found before looking
+        # for live actors: "no live actor" (exit 1) is the state of a run, not of the command.
+        print(f"fedhub chaos: {_no_such_actor(args.target, known)}", file=sys.stderr)
+        return 2
     who = "roles=all" if args.target == "all" else (
         f"roles={args.target}" if args.target in chaos.ROLES else f"names={args.target}")
     count = args.count if args.count is not None else (None if args.every else 1)
@@ -82,16 +95,15 @@ def run(args: argparse.Namespace) -> int:
                           file=sys.stderr)
                     return 1
                 known = _names(d)
-                if args.every is None or (args.target not in (*chaos.ROLES, "all")
-                                          and args.target not in known):
-                    # Said, not ignored: a name the run does not have, or nothing live to hit
-                    # now (with --every, a named actor in its restart is waited for).
-                    names = ", ".join(sorted(known)[:12]) + (", ..." if len(known) > 12 else "")
-                    what = ("no live actor matches now" if args.target in known
-                            or args.target in (*chaos.ROLES, "all")
-                            else "the run has no actor of that name")
-                    print(f"fedhub chaos: {args.target!r}: {what}; its actors: {names} (or a "
-                          f"role: {', '.join(chaos.ROLES)}, all)", file=sys.stderr)
+                if args.target not in (*chaos.ROLES, "all", *known):  # (its table came late)
+                    print(f"fedhub chaos: {_no_such_actor(args.target, known)}",
+                          file=sys.stderr)
+                    return 2
+                if args.every is None:
+                    # Said, not ignored: nothing live to hit now (with --every, a named actor
+                    # in its restart is waited for).
+                    print(f"fedhub chaos: {args.target!r}: no live actor matches now; "
+                          f"{_actors_and_roles(known)}", file=sys.stderr)
                     return 1
             if inj.done() or args.every is None:
                 break
@@ -101,6 +113,23 @@ def run(args: argparse.Namespace) -> int:
     finally:
         events.close()
     return 0
+
+
+def _actors_and_roles(known: list[str]) -> str:
+    from fedhub.job import chaos
+
+    names = ", ".join(sorted(known)[:12]) + (", ..." if len(known) > 12 else "")
+    return f"its actors: {names or 'none yet'} (or a role: {', '.join(chaos.ROLES)}, all)"
+
+
+def _no_such_actor(target: str, known: list[str]) -> str:
+    import difflib
+
+    from fedhub.job import chaos
+
+    near = difflib.get_close_matches(target, [*chaos.ROLES, "all", *known], n=1)
+    return (f"{target!r}: the run has no actor of that name"
+            + (f" (did you mean {near[0]}?)" if near else "") + f"; {_actors_and_roles(known)}")
 
 
 def _names(d: Path) -> list[str]:

@@ -34,15 +34,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _parse_sets(items: list[str]) -> dict:
-    import yaml
+    """Env parameters from `--set k=v` (or `env.params.k=v`), each read as the config reads a
+    `--set` (`fedhub.config.parse_override`: a YAML value, bounded)."""
+    from fedhub import config
 
     out = {}
     for text in items:
-        if "=" not in text:
-            raise ValueError(f"--set {text!r} is not of the form key=value")
-        key, raw = text.split("=", 1)
-        key = key.strip().removeprefix("env.params.")
-        out[key] = yaml.safe_load(raw) if raw.strip() else ""
+        try:
+            parts, value = config.parse_override(text)
+        except config.ConfigError as exc:
+            raise ValueError(f"--set: {exc}") from None
+        out[".".join(parts).removeprefix("env.params.")] = value
     return out
 
 
@@ -65,12 +67,20 @@ def format_table(res: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from fedhub import config, envs
+    from fedhub.config.memory import machine_ram
     from fedhub.tools import policies
 
     try:
         pol = policies.load_policy(args.source, round=args.round)
-        res = policies.evaluate(pol, episodes=args.episodes, seed=args.seed, uavs=args.uavs,
-                                 world=args.world, **_parse_sets(args.overrides))
+        episodes, uavs, seed = policies.evaluation_size(pol, args.episodes, args.uavs, args.seed)
+        world = args.world or pol.world
+        # Every episode is flown at once: bounded as a config's evaluation is (half the RAM).
+        policies.check_flight(episodes, uavs, seed, pol.obs_dim,
+                              pairs=world is None or envs.is_builtin(world),
+                              ram=machine_ram(), share=config.MEMORY_FRACTION)
+        res = policies.evaluate(pol, episodes=episodes, seed=seed, uavs=uavs,
+                                world=args.world, **_parse_sets(args.overrides))
     except (policies.PolicyError, ValueError, TypeError, OSError) as exc:
         print(f"fedhub eval: {exc}", file=sys.stderr)
         return 2

@@ -18,7 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run dir (or a checkpoint dir / global.npz) to export")
     parser.add_argument("--round", type=int, default=None, metavar="N",
                         help="the checkpoint after round N (1-based; default: the latest)")
-    parser.add_argument("--out", required=True, help="output file, e.g. policy.pt (sidecar: policy.json)")
+    parser.add_argument("--out", required=True,
+                        help="output file ending in .pt, e.g. policy.pt (sidecar: policy.json)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 HELP = "generate CURVE keys (server, client, authorized/) for tcp:// actor endpoints"
 
@@ -17,6 +18,11 @@ def run(args) -> int:
 
     try:
         d = generate_keys(args.dir, overwrite=args.force)
+    except NotADirectoryError as exc:  # (a FileExistsError to mkdir: said before it)
+        where = "" if Path(exc.filename) == Path(args.dir) else f" (in {args.dir})"
+        print(f"fedhub keys: {exc.filename}{where} is a file, not a directory; give a folder "
+              f"for the keys (it is made if missing)", file=sys.stderr)
+        return 2
     except FileExistsError:
         print(f"fedhub keys: {args.dir} already holds keys (--force replaces them; a run using "
               f"them then needs the new ones)", file=sys.stderr)

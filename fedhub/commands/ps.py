@@ -23,6 +23,7 @@ HELP = "list the runs under ./runs (name, state, rounds, success), or one run's 
 
 COLUMNS = ("name", "role", "cluster", "pid", "state", "restarts", "heartbeat_age_s")
 RUN_COLUMNS = ("name", "state", "rounds", "success", "started", "wall time")
+DEFAULT_ROOT = "runs"  # where `fedhub up` puts runs (run.runs_root's default)
 STATE_STYLE = {"alive": "green", "starting": "yellow", "restarting": "yellow", "dead": "red",
                "gave_up": "bold red", "stopped": "dim", rundir.STALE: "bold red",
                "running": "green", "finished": "blue", "failed": "bold red", "created": "dim"}
@@ -31,7 +32,9 @@ STATE_STYLE = {"alive": "green", "starting": "yellow", "restarting": "yellow", "
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", nargs="?", default=None,
                         help="run directory (runs/<name>); omit to list the runs under --root")
-    parser.add_argument("--root", default="runs", help="where the runs are (default ./runs)")
+    parser.add_argument("--root", default=None,
+                        help=f"where the runs are, a folder (default ./{DEFAULT_ROOT}; when that "
+                        "does not exist yet: no runs)")
     parser.add_argument("--json", action="store_true", help="print a JSON list of objects")
 
 
@@ -141,7 +144,12 @@ def _list_runs(args: argparse.Namespace) -> int:
 
     from fedhub.monitor.widgets import fmt_duration, fmt_pct
 
-    root = Path(args.root)
+    root = Path(args.root if args.root is not None else DEFAULT_ROOT)
+    if args.root is not None and not root.is_dir():  # named, so meant to exist: a typo?
+        what = "is a file" if root.exists() else "does not exist"
+        print(f"fedhub ps: --root {root} {what}; give the folder the runs are in (default "
+              f"./{DEFAULT_ROOT})", file=sys.stderr)
+        return 2
     table = runs(root)
     if args.json:
         print(json.dumps(table, indent=2))

@@ -33,49 +33,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="film: a frame every K steps (default 1)")
 
 
-def _parse_value(raw: str):
-    import yaml
-
-    return yaml.safe_load(raw) if raw.strip() else ""
-
-
 def _resolve(args, trained=None) -> tuple[str, dict]:
     """(env name, env params) from config file, --env and --set; a trained policy's world when
     neither a config nor --env names one."""
-    import yaml
+    from fedhub import config
 
     short, cfg_over = {}, []
-    for text in args.overrides:
-        if "=" not in text:
-            raise ValueError(f"--set {text!r} is not of the form key=value")
-        key, raw = text.split("=", 1)
-        key = key.strip()
+    for text in args.overrides:  # read as the config reads a --set: a YAML value, bounded
+        try:
+            parts, value = config.parse_override(text)
+        except config.ConfigError as exc:
+            raise ValueError(f"--set: {exc}") from None
+        key = ".".join(parts)
         if key.startswith("env.params."):
-            short[key[len("env.params."):]] = _parse_value(raw)
+            short[key[len("env.params."):]] = value
         elif "." in key:
             cfg_over.append(text)
         else:
-            short[key] = _parse_value(raw)
+            short[key] = value
     name, params = "pd_chem", {}
     if (trained is not None and trained.world is not None and args.config is None
             and args.env in (None, trained.world)):
         name, params = trained.world, trained.env_params
     if args.config is not None:
         try:
-            from fedhub import config
-        except ImportError:
-            config = None
-        if config is not None and hasattr(config, "load"):
-            try:
-                cfg = config.load(args.config, cfg_over, check_env=False)
-            except config.ConfigError as exc:
-                raise ValueError(str(exc)) from None
-            name, params = cfg.env.name, dict(cfg.env.params or {})
-        else:
-            with open(args.config) as fh:
-                doc = yaml.safe_load(fh) or {}
-            env = doc.get("env", {}) or {}
-            name, params = env.get("name", name), dict(env.get("params", {}) or {})
+            cfg = config.load(args.config, cfg_over, check_env=False)
+        except config.ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        name, params = cfg.env.name, dict(cfg.env.params or {})
     if args.env is not None:
         if args.config is not None and args.env != name:
             params = {}  # the config's params belong to another env
@@ -84,34 +69,82 @@ def _resolve(args, trained=None) -> tuple[str, dict]:
     return name, params
 
 
+#: What `--out` may end in: a picture, or a film (`fedhub.envs.film`).
+PICTURE, FILMS = ".png", (".gif", ".mp4")
+
+
+def _check_flags(args) -> None:
+    """The flags that need no world: --out's suffix, --fps, --every (ValueError naming it)."""
+    from pathlib import Path
+
+    suffix = Path(args.out).suffix
+    if suffix not in (PICTURE, *FILMS):
+        raise ValueError(f"--out {args.out}: give a file ending in {PICTURE} (a picture), "
+                         f"{' or '.join(FILMS)} (a film; .mp4 needs ffmpeg)"
+                         + (f", not {suffix}" if suffix else ""))
+    for flag, value in (("--fps", args.fps), ("--every", args.every)):
+        if value < 1:
+            raise ValueError(f"{flag} must be ≥ 1, got {value}")
+
+
+def _policy_names(envs) -> str:
+    """The reference policies --policy names, each with the worlds that have it."""
+    worlds: dict[str, list[str]] = {}
+    for w in envs.ENV_NAMES:
+        for n in envs.baseline_names(w):
+            worlds.setdefault(n, []).append(w)
+    return ", ".join(n if len(ws) == len(envs.ENV_NAMES) else f"{n} ({', '.join(ws)})"
+                     for n, ws in worlds.items())
+
+
+def _load_trained(policies, envs, text: str):
+    """The trained policy --policy names; an unknown name that is no path lists the names."""
+    import difflib
+    from pathlib import Path
+
+    if not Path(text).exists():
+        names = [n for w in envs.ENV_NAMES for n in envs.baseline_names(w)]
+        near = difflib.get_close_matches(text, names, n=1)
+        raise ValueError(f"--policy {text}: no such file or directory, and no reference policy "
+                         f"of that name: {_policy_names(envs)}, or a run dir, checkpoint dir, "
+                         f"policy.pt or .npz of Params"
+                         + (f" (did you mean {near[0]}?)" if near else ""))
+    return policies.load_policy(text)
+
+
 def run(args: argparse.Namespace) -> int:
-    from fedhub import envs
+    from fedhub import config, envs
+    from fedhub.config.memory import machine_ram
+    from fedhub.envs import registry
     from fedhub.envs.render import render_episode
     from fedhub.tools import policies
 
     trained = None
     try:
+        _check_flags(args)
         references = {n for w in envs.ENV_NAMES for n in envs.baseline_names(w)}
         if args.policy not in references:
-            trained = policies.load_policy(args.policy)
+            trained = _load_trained(policies, envs, args.policy)
         name, params = _resolve(args, trained)
         if not envs.is_builtin(name):
-            from fedhub.envs import registry
-
             registry.spec(name, params)  # an unknown name says so (WorldError), not "third-party"
             raise ValueError(f"{name} is a third-party world: fedhub render draws the built-in "
                              f"worlds only ({', '.join(envs.ENV_NAMES)}); use the env's own "
                              "render_mode (docs/worlds.md, 'Limits')")
-        envs.make_params(name, **params)
+        world = envs.make_params(name, **params)
         if trained is not None:
             trained.check_world(name, params)
-    except (ValueError, TypeError, OSError) as exc:  # PolicyError is a ValueError
+        # The episode's UAVs are bounded as a config's evaluation is (half the RAM).
+        policies.check_flight(1, args.n_uavs, args.seed, registry.spec(name, params).obs_dim,
+                              steps=world.max_steps + 1, ram=machine_ram(),
+                              share=config.MEMORY_FRACTION,
+                              flags={"episodes": None, "uavs": "--n-uavs"})
+    except (ValueError, TypeError, OSError) as exc:  # PolicyError, WorldError are ValueErrors
         print(f"fedhub render: {exc}", file=sys.stderr)
         return 2
-    film = str(args.out).lower().endswith((".gif", ".mp4"))
     try:
         policy = trained.act if trained else args.policy
-        if film:
+        if args.out.endswith(FILMS):
             from fedhub.envs.film import animate_episode
 
             res = animate_episode(name, args.out, policy=policy, seed=args.seed,

@@ -9,7 +9,10 @@ HELP = "check a config file against the schema (exit 2 naming the bad field)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", help="YAML config file, or a built-in name (pd_chem, sd_fire, smoke)")
+    from fedhub import configs  # the shipped configs, listed without the schema (fast --help)
+
+    parser.add_argument("config", help="YAML config file, or a built-in name "
+                        f"({', '.join(configs.names())})")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a field, e.g. --set protocol.K=32 (repeatable)")
     parser.add_argument("--quiet", "-q", action="store_true", help="print nothing when valid")

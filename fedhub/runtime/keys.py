@@ -8,6 +8,7 @@ cannot complete the handshake, so no call reaches the actor.
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 from pathlib import Path
@@ -25,10 +26,17 @@ class Keys(NamedTuple):
 
 
 def generate_keys(directory: str | os.PathLike, overwrite: bool = False) -> Path:
-    """Create the server and client keypairs and `authorized/` in `directory`; returns it."""
+    """Create the server and client keypairs and `authorized/` in `directory` (made if missing);
+    returns it. `NotADirectoryError` (its `filename` the culprit) when `directory`, or the
+    nearest of its parents that exists, is a file; `FileExistsError` when it holds keys."""
     import zmq.auth
 
     d = Path(directory)
+    for p in (d, *d.parents):  # the nearest that exists must be a folder to make `d` in
+        if p.exists():
+            if not p.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, "not a directory", str(p))
+            break
     if (d / "server.key_secret").exists() and not overwrite:
         raise FileExistsError(f"{d} already holds keys (pass overwrite=True to replace them)")
     d.mkdir(parents=True, exist_ok=True)

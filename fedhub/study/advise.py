@@ -37,14 +37,41 @@ def pareto_front(points: list[dict], x: str = "energy_learn_kj", y: str = "final
     return sorted(front, key=lambda p: sx * p[x])
 
 
+def joules(kj: float, up: bool = False) -> str:
+    """Energy in kJ shown in joules (the unit of `--energy-budget`) to 3 significant figures, so
+    a budget can be read off the table: 0.0289 kJ is 28.9, 25 kJ is 25,000, 1.2 mJ is 0.00120.
+    `up`: rounded up instead, the smallest such budget that the energy fits."""
+    j = 1e3 * kj
+    if not _finite(j) or j == 0:
+        return f"{j:g}"
+    digits = 2 - math.floor(math.log10(abs(j)))  # decimals that leave 3 significant figures
+    if up:  # (rounded first to 6 places: 28.900000000000002 J still fits 28.9)
+        j = math.ceil(round(j * 10.0 ** digits, 6)) / 10.0 ** digits
+    return f"{round(j, digits):,.{max(digits, 0)}f}"
+
+
+#: A budget the energy exceeds by less than this share still fits it (floating-point noise:
+#: 0.0289 kJ is 28.900000000000002 J, and a budget of 28.9 read off the table must take it).
+BUDGET_SLACK = 1e-9
+
+
+def as_given(x: float) -> str:
+    """A number a person typed, shown as typed (0.05 stays 0.05; 25000 is 25,000)."""
+    return f"{int(x):,}" if float(x).is_integer() and abs(x) < 1e15 else repr(float(x))
+
+
 def recommend(front: list[dict], energy_budget: float | None = None,
               target: float | None = None) -> tuple[dict | None, str]:
     """The recommended front point and why."""
     cand = list(front)
     if energy_budget is not None:
-        cand = [p for p in cand if p["energy_learn_kj"] * 1e3 <= energy_budget]
+        cand = [p for p in cand
+                if p["energy_learn_kj"] * 1e3 <= energy_budget * (1 + BUDGET_SLACK)]
         if not cand:
-            return None, f"no configuration fits the energy budget of {energy_budget:,.0f} J"
+            least = min((p["energy_learn_kj"] for p in front), default=None)
+            return None, (f"no configuration fits the energy budget of {as_given(energy_budget)} J"
+                          + (f"; the cheapest needs a budget of {joules(least, up=True)} J"
+                             if least is not None else ""))
     if target is not None:
         hit = [p for p in cand if p["final_success"] >= target]
         if not hit:
@@ -115,12 +142,13 @@ def table(result: dict) -> str:
     lines = []
     for env, w in result["worlds"].items():
         lines.append(f"{env}: Pareto front of final success against learning energy")
-        lines.append("  " + "  ".join(f"{k:>14}" for k in keys) + "  success %  energy kJ   UCR")
+        lines.append("  " + "  ".join(f"{k:>14}" for k in keys)
+                     + "  success %   energy J   UCR")
         for p in w["front"]:
             mark = " *" if p is w["recommended"] else ""
             ucr = p.get("ucr_mean")
             lines.append("  " + "  ".join(f"{str(p.get(k)):>14}" for k in keys)
-                         + f"  {100 * p['final_success']:9.1f}  {p['energy_learn_kj']:9.1f}  "
+                         + f"  {100 * p['final_success']:9.1f}  {joules(p['energy_learn_kj']):>9}  "
                          + (f"{ucr:5.3f}" if _finite(ucr) else "    –") + mark)
         rec = w["recommended"]
         if rec is None:
@@ -128,8 +156,8 @@ def table(result: dict) -> str:
         else:
             desc = ", ".join(f"{k}={rec.get(k)}" for k in keys)
             lines.append(f"  recommended: {desc} ({w['why']}): {100 * rec['final_success']:.1f} % "
-                         f"for {rec['energy_learn_kj']:,.1f} kJ")
+                         f"for {joules(rec['energy_learn_kj'])} J")
     return "\n".join(lines)
 
 
-__all__ = ["advise", "pareto_front", "recommend", "table", "math"]
+__all__ = ["advise", "as_given", "joules", "pareto_front", "recommend", "table", "math"]

@@ -23,6 +23,10 @@ from fedhub.journal import rundir
 ENERGY_TERMS = rundir.ENERGY_TERMS
 TERM_COLORS = {"fly": "tab:cyan", "train": "tab:purple", "comm": "tab:orange", "agg": "tab:blue"}
 FIGURES = ("success.png", "ucr.png", "energy_split.png", "energy_cumulative.png")
+#: The sharpest figures drawn: the widest (11 x 4 inches) is then 13,200 x 4,800 pixels, about
+#: 250 MB while drawn; print quality is 300 dpi, and matplotlib's own limit lies far beyond
+#: what memory holds (dpi 100,000 would need terabytes).
+MAX_DPI = 1200
 
 
 class PlotError(Exception):
@@ -285,6 +289,14 @@ def _cumulative_figure(plt, datas: list[RunData], title: str):
     return fig
 
 
+def check_dpi(dpi: int, name: str = "dpi") -> None:
+    """PlotError unless `dpi` is a resolution the figures can be drawn at (1..`MAX_DPI`);
+    `name` is how the caller spells it (`--dpi` on the command line)."""
+    if isinstance(dpi, bool) or not isinstance(dpi, int) or not 1 <= dpi <= MAX_DPI:
+        raise PlotError(f"{name} must be between 1 and {MAX_DPI} (dots per inch; default 120, "
+                        f"print quality 300), got {dpi!r}")
+
+
 def plot_run(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str] | None = None,
              dpi: int = 120) -> list[Path]:
     """Write the four figures of `run_dir` to `out_dir` (default RUN_DIR/figures)."""
@@ -299,6 +311,7 @@ def plot_runs(run_dirs, out_dir: str | os.PathLike[str], dpi: int = 120) -> list
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    check_dpi(dpi)
     run_dirs = [Path(d) for d in run_dirs]
     if not run_dirs:
         raise PlotError("no run dir given")

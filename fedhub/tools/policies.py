@@ -28,6 +28,9 @@ from fedhub.journal import rundir
 from fedhub.rl import policy as rl_policy
 
 FORMAT = "fedhub.policy/1"
+#: The file name ending of an exported policy (`export`): the loader reads any other name but
+#: .npz as one, and a .npz as Params.
+EXPORT_SUFFIX = ".pt"
 
 Params = dict[str, np.ndarray]
 
@@ -251,16 +254,39 @@ def load_policy(path: str | os.PathLike, round: int | None = None) -> Policy:
     if p.suffix == ".npz":
         if p.name == rundir.GLOBAL_NPZ:
             return _from_checkpoint(p.parent)
-        try:
-            params = _read_theta(p)
-        except (OSError, ValueError) as exc:
-            raise PolicyError(f"{p}: not a readable .npz: {exc}") from None
-        return Policy(params, {"source": str(p)})
+        return Policy(_read_params(p), {"source": str(p)})
     return _from_export(p)
 
 
+def _one_line(exc: BaseException, limit: int = 160) -> str:
+    """An exception as one short line for an error message: its type and the first line of its
+    text, cut at `limit` characters (a reader's error may quote kilobytes of the file)."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if len(text) > limit:
+        text = text[:limit] + f"... ({len(str(exc)):,} characters)"
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _read_params(path: Path) -> Params:
+    """θ of a `.npz` (a checkpoint's global.npz or a plain .npz of Params), every value a numeric
+    array; else PolicyError in one line (a torch file under a .npz name holds no arrays)."""
+    import zipfile
+
+    try:
+        params = _read_theta(path)
+        bad = next((k for k, v in params.items() if not isinstance(v, np.ndarray)
+                    or v.dtype.kind not in "fiub"), None)
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise PolicyError(f"{path}: not an .npz of Params: {_one_line(exc)}") from None
+    if bad is not None or not params:
+        what = f"its entry {bad!r} is no numeric array" if bad is not None else "it holds no arrays"
+        raise PolicyError(f"{path}: not an .npz of Params ({what}); `fedhub export` writes a "
+                          f"policy.pt, give that, a run dir or a checkpoint dir")
+    return params
+
+
 def _from_checkpoint(ckpt: Path) -> Policy:
-    params = _read_theta(ckpt / rundir.GLOBAL_NPZ)
+    params = _read_params(ckpt / rundir.GLOBAL_NPZ)
     run_dir = ckpt.parent.parent
     if not is_run_dir(run_dir):
         return Policy(params, {"source": str(ckpt), "round": rundir.checkpoint_round(ckpt) if
@@ -283,9 +309,8 @@ def _from_export(pt: Path) -> Policy:
         state = torch.load(pt, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a file that is not a state_dict
         raise PolicyError(f"{pt}: not a torch state_dict loadable with weights_only=True "
-                          f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
-                          f"give a policy.pt written by `fedhub export`, a run dir or a "
-                          f"checkpoint dir") from None
+                          f"({_one_line(exc)}); give a policy.pt written by `fedhub export`, a "
+                          f"run dir or a checkpoint dir") from None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise PolicyError(f"{pt}: expected a state_dict (name -> tensor)")
     params = {k: v.detach().cpu().numpy() for k, v in state.items()}
@@ -300,16 +325,19 @@ def _from_export(pt: Path) -> Policy:
 
 
 def export(source: str | os.PathLike, out: str | os.PathLike, round: int | None = None) -> dict:
-    """Write θ of `source` (see `load_policy`) as a torch state_dict to `out` and the sidecar
-    next to it (`out` with .json); returns the sidecar."""
+    """Write θ of `source` (see `load_policy`) as a torch state_dict to `out` (a file ending in
+    `EXPORT_SUFFIX`, .pt) and the sidecar next to it (`out` with .json); returns the sidecar."""
     import torch
 
-    pol = load_policy(source, round)
     out = Path(out)
-    if out.suffix == ".json":
-        raise PolicyError(f"--out {out}: the .json name is the sidecar's; give e.g. policy.pt")
     if out.is_dir():
-        raise PolicyError(f"--out {out} is a directory; give a file, e.g. {out / 'policy.pt'}")
+        raise PolicyError(f"--out {out} is a directory; give a file, e.g. "
+                          f"{out / ('policy' + EXPORT_SUFFIX)}")
+    if out.suffix != EXPORT_SUFFIX:  # what the loader reads as a state_dict: .npz is Params
+        raise PolicyError(f"--out {out}: an exported policy is a torch state_dict, a file ending "
+                          f"in {EXPORT_SUFFIX} (e.g. policy{EXPORT_SUFFIX}; its sidecar gets "
+                          f".json beside it)")
+    pol = load_policy(source, round)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {k: v for k, v in pol.meta.items() if k != "source"}
     meta.setdefault("format", FORMAT)
@@ -336,6 +364,90 @@ def export(source: str | os.PathLike, out: str | os.PathLike, round: int | None 
 RATES = ("success_rate", "hazard_failure_rate", "collision_rate", "out_of_bounds_rate",
          "timeout_rate")
 
+#: The flags of a command that flies episodes, by quantity; `check_flight(flags=...)` changes them
+#: (`fedhub render` flies one episode, no flag, of `--n-uavs` UAVs).
+FLIGHT_FLAGS: dict[str, str | None] = {"episodes": "--episodes", "uavs": "--uavs", "seed": "--seed"}
+
+
+def flight_bytes(episodes: int, uavs: int, obs_dim: int, *, pairs: bool = True,
+                 steps: int = 0) -> int:
+    """Bytes `episodes` episodes of `uavs` UAVs flown side by side need (an estimate, as the
+    config's `estimate_memory` makes one for `protocol.eval_episodes` x `protocol.eval_uavs`):
+    the per-UAV state (its evaluation term), with `pairs` (a built-in world) the collision pairs
+    of every episode (two int64 per pair i < j, and the n x n masks that find them), and
+    `steps` recorded steps per UAV (`fedhub render`'s trajectories)."""
+    agents = episodes * uavs
+    total = agents * (obs_dim + 64) * 8 * 2
+    if pairs:
+        total += 8 * episodes * uavs * (uavs - 1) + 10 * uavs * uavs
+    return int(total + 2 * agents * steps * 33)  # position, exposure, active; stacked once
+
+
+def _largest(fits) -> int:
+    """The largest n ≥ 1 with `fits(n)` (fits falls as n grows), or 0."""
+    lo, hi = 0, 1
+    while fits(hi):
+        lo, hi = hi, hi * 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    return lo
+
+
+def check_seed(seed: int, flag: str = "--seed") -> None:
+    """PolicyError naming `flag` unless `seed` is one numpy takes (an integer ≥ 0): the one
+    rule of every command's --seed that seeds a numpy generator (eval, render, chaos)."""
+    if seed < 0:
+        raise PolicyError(f"{flag} must be an integer ≥ 0 (a numpy seed), got {seed}")
+
+
+def check_flight(episodes: int, uavs: int, seed: int, obs_dim: int = 0, *, pairs: bool = True,
+                 steps: int = 0, ram: int = 0, share: float = 0.5,
+                 flags: dict[str, str | None] | None = None) -> None:
+    """PolicyError naming the flag (`FLIGHT_FLAGS`, or `flags`) unless `episodes` and `uavs` are
+    ≥ 1, `seed` ≥ 0 and, given this machine's `ram` (bytes; 0: unknown, not checked), the
+    episodes fit in `share` of it by `flight_bytes`. The callers pass the config's own memory
+    rule (`fedhub.config.memory.machine_ram()`, `MEMORY_FRACTION`): this layer does not import it."""
+    f = {**FLIGHT_FLAGS, **(flags or {})}
+    for key, value in (("episodes", episodes), ("uavs", uavs)):
+        if value < 1:
+            raise PolicyError(f"{f[key] or key} must be ≥ 1, got {value}")
+    check_seed(seed, f["seed"])
+    need = flight_bytes(episodes, uavs, obs_dim, pairs=pairs, steps=steps)
+    limit = share * ram
+    if not ram or need <= limit:
+        return
+
+    def fits(n: int, m: int) -> bool:
+        return flight_bytes(n, m, obs_dim, pairs=pairs, steps=steps) <= limit
+
+    def gb(n: float) -> str:
+        return f"{n / 2**30:,.1f} GB"
+
+    over = f"more than {share:.0%} of this machine's {gb(ram)} RAM"
+    if f["episodes"] is None:  # one episode, its size the only flag
+        raise PolicyError(f"{f['uavs']} {uavs:,}: an episode of {uavs:,} UAVs needs about "
+                          f"{gb(need)}, {over}; {f['uavs']} must be between 1 and "
+                          f"{_largest(lambda m: fits(episodes, m)):,} here")
+    head = (f"{f['episodes']} {episodes:,} x {f['uavs']} {uavs:,}: {episodes * uavs:,} UAVs "
+            f"flown side by side need about {gb(need)}, {over}")
+    most = _largest(lambda n: fits(n, uavs))
+    if most >= 1:
+        raise PolicyError(f"{head}; {f['episodes']} must be between 1 and {most:,} with "
+                          f"{f['uavs']} {uavs:,}")
+    raise PolicyError(f"{head}; even one episode is too big: {f['uavs']} must be between 1 and "
+                      f"{_largest(lambda m: fits(1, m)):,}")
+
+
+def evaluation_size(pol: Policy, episodes: int | None = None, uavs: int | None = None,
+                    seed: int | None = None) -> tuple[int, int, int]:
+    """(episodes, uavs, seed) of an evaluation of `pol`: those given, else the run's own test
+    evaluation of this checkpoint (the sidecar's), else 100 episodes of 4 UAVs, seed 0."""
+    ev = pol.meta.get("evaluation") or {}
+    return (int(episodes if episodes is not None else ev.get("episodes", 100)),
+            int(uavs if uavs is not None else ev.get("uavs", 4)),
+            int(seed if seed is not None else ev.get("seed", 0)))
+
 
 def evaluate(pol: Policy, episodes: int | None = None, seed: int | None = None,
              uavs: int | None = None, world: str | None = None, **overrides) -> dict:
@@ -353,11 +465,8 @@ def evaluate(pol: Policy, episodes: int | None = None, seed: int | None = None,
         raise PolicyError("this policy does not say its world: give --world")
     params = {**(pol.env_params if name == pol.world else {}), **overrides}
     pol.check_world(name, params)
-    episodes = int(episodes if episodes is not None else ev.get("episodes", 100))
-    uavs = int(uavs if uavs is not None else ev.get("uavs", 4))
-    seed = int(seed if seed is not None else ev.get("seed", 0))
-    if episodes < 1 or uavs < 1:
-        raise PolicyError(f"episodes and uavs must be ≥ 1, got {episodes} and {uavs}")
+    episodes, uavs, seed = evaluation_size(pol, episodes, uavs, seed)
+    check_flight(episodes, uavs, seed)  # (memory: `fedhub eval` checks it, with the config's rule)
     world_opts = pol.world_options if name == pol.world else None
     # A third-party world has no hand-written heuristic: the policy stands beside random only.
     others = [w for w in ("random", "heuristic") if w in envs.baseline_names(name)]
