@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from typing import Annotated
+
+from pydantic import AfterValidator, BaseModel, ConfigDict
 
 from fedhub.rl.dqn_config import Real
 
@@ -33,3 +35,17 @@ class Section(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True, use_attribute_docstrings=True,
                               allow_inf_nan=False, validate_assignment=False)
+
+
+def folder_name(v: str) -> str:
+    """`v` if it is one folder name (the run dir is <runs_root>/<name>), else `RuleError`: never a
+    path that leads elsewhere ("../x", "/tmp/x", "a/b")."""
+    if v in (".", "..") or any(c in v for c in "/\\\0") or len(v) > 200:
+        raise RuleError("", f"{v[:60]!r} is not a folder name: the run dir is runs/<name>; give a "
+                        "name without '/', '\\' or NUL, not '.' or '..', at most 200 characters "
+                        "(or --run-dir PATH for a run dir elsewhere)")
+    return v
+
+
+#: A config string that names one folder (`folder_name`).
+FolderName = Annotated[str, AfterValidator(folder_name)]

@@ -15,7 +15,7 @@ from pydantic import (
 )
 
 from fedhub.config.aggregation import AggregationConfig
-from fedhub.config.base import ConfigError, Num, RuleError, Section
+from fedhub.config.base import ConfigError, FolderName, Num, RuleError, Section
 from fedhub.config.memory import estimate_memory, gb, machine_ram
 from fedhub.protocol import rules
 from fedhub.rl.dqn_config import DQNConfig
@@ -39,7 +39,7 @@ MAX_SEED = 2**32 - 1
 class RunConfig(Section):
     """What this run is called, its seed and length."""
 
-    name: str = ""
+    name: FolderName = ""
     """run name; the run dir is runs/<name> (empty: the config file's stem)"""
     seed: int = Field(0, ge=0, le=MAX_SEED)
     """master seed: scheduler, envs, network init and replay sampling derive from it"""
@@ -49,17 +49,6 @@ class RunConfig(Section):
     """write a checkpoint every this many rounds (and at the end)"""
     runs_root: str = "runs"
     """parent directory of run dirs when --run-dir is not given"""
-
-    @field_validator("name")
-    @classmethod
-    def _one_folder_name(cls, v: str) -> str:
-        # The run dir is <runs_root>/<name>: a name is one folder name, never a path that
-        # leads elsewhere ("../x", "/tmp/x", "a/b").
-        if v in (".", "..") or any(c in v for c in "/\\\0") or len(v) > 200:
-            raise RuleError("", f"{v[:60]!r} is not a folder name: the run dir is runs/<name>; give "
-                             "a name without '/', '\\' or NUL, not '.' or '..', at most 200 "
-                             "characters (or --run-dir PATH for a run dir elsewhere)")
-        return v
 
 
 #: The EnvConfig fields that are a third-party world's options (`fedhub.envs.registry.WorldOptions`).
