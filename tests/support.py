@@ -119,3 +119,18 @@ def stop_node_groups(procs: list[subprocess.Popen]) -> None:
                 pass
         p.wait(timeout=30)
         psutil.wait_procs(kids, timeout=10)
+
+
+#: A sweep trial as short as a trial can be (the study tests' base `set`).
+TINY_SET = {"run.rounds": 3, "protocol.eval_every": 3, "protocol.diag_every": 3,
+            "replay.log_experience": False}
+
+
+def write_spec(path: Path, **over) -> Path:
+    """A sweep spec over the smoke config (two trials of TINY_SET), `over` replacing its keys."""
+    import yaml
+
+    data = {"name": "t", "base": str(SMOKE), "set": dict(TINY_SET),
+            "grid": {"protocol.b": [8, 16]}, "seeds": [0]} | over
+    path.write_text(yaml.safe_dump(data))
+    return path

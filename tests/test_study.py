@@ -10,25 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy import stats as sps
-from support import ROOT, SMOKE
+from support import ROOT, SMOKE, TINY_SET, write_spec
 
 from fedhub import cli
 from fedhub.study import advise as advise_mod
 from fedhub.study import report, spec, stats, sweep
 from fedhub.study.results import COLUMNS, DESIGN, design, summarize
-
-TINY_SET = {"run.rounds": 3, "protocol.eval_every": 3, "protocol.diag_every": 3,
-            "replay.log_experience": False}
-
-
-def write_spec(path: Path, **over) -> Path:
-    import yaml
-
-    data = {"name": "t", "base": str(SMOKE), "set": dict(TINY_SET),
-            "grid": {"protocol.b": [8, 16]}, "seeds": [0]} | over
-    path.write_text(yaml.safe_dump(data))
-    return path
-
 
 # ---- spec -----------------------------------------------------------------------------------
 

@@ -4,6 +4,7 @@ key path, the bad value and what is allowed, built from pydantic's errors."""
 
 from __future__ import annotations
 
+import reprlib
 import typing
 from collections.abc import Iterator
 from typing import Any, Literal
@@ -132,6 +133,44 @@ def json_schema() -> dict:
 # Building a Config from plain data; errors with path, value and what is allowed
 # ---------------------------------------------------------------------------------------------
 
+#: An error message quotes a user's value (or key, or path) in at most this many characters:
+#: a value may be a megabyte of YAML, and its message is read by a person.
+MAX_SHOWN = 300
+
+
+class _Shown(reprlib.Repr):
+    def repr_int(self, x: int, level: int) -> str:
+        try:
+            return super().repr_int(x, level)
+        except ValueError:  # past Python's digit limit for str(): hex/octal YAML has none
+            return f"<an integer of {x.bit_length():,} bits>"
+
+
+_REPR = _Shown()
+_REPR.maxlevel = 4
+_REPR.maxdict = _REPR.maxlist = _REPR.maxtuple = _REPR.maxset = _REPR.maxfrozenset = 12
+_REPR.maxstring = _REPR.maxother = _REPR.maxlong = MAX_SHOWN
+
+#: A rule's whole message (`RuleError`, which may quote values itself) is cut to this length.
+MAX_MESSAGE = 2000
+
+
+def shorten(text: str, limit: int = MAX_SHOWN) -> str:
+    """`text` cut to about `limit` characters for an error message: its start and its end (where
+    a message says what would fix it), and how much was left out between them."""
+    text = str(text)
+    if len(text) <= limit:
+        return text
+    head, tail = (2 * limit) // 3, limit // 3
+    return f"{text[:head]} ...[{len(text) - head - tail:,} characters]... {text[len(text) - tail:]}"
+
+
+def shown(value: Any, limit: int = MAX_SHOWN) -> str:
+    """repr(value) as an error message quotes a user's value: at most `limit` characters, and
+    cheap whatever its size (reprlib: long lists, strings and deep nesting are elided as they
+    are formatted, not after). The one rule of config and sweep-spec errors."""
+    return shorten(_REPR.repr(value), limit)
+
 
 def _clean(msg: str) -> str:
     for prefix in ("Value error, ", "Assertion failed, "):
@@ -149,11 +188,18 @@ def _lookup(data: Any, parts: list[str]) -> Any:
 
 
 def _config_error(exc: ValidationError, data: Any) -> ConfigError:
+    path, message = _error_text(exc, data)
+    return ConfigError(shorten(path), message)
+
+
+def _error_text(exc: ValidationError, data: Any) -> tuple[str, str]:
+    """(key path, message) of the first error: the value as `shown`, what is allowed."""
     err = exc.errors(include_url=False)[0]
     loc = [str(x) for x in err["loc"]]
     rule = (err.get("ctx") or {}).get("error")
     if isinstance(rule, RuleError):
-        return ConfigError(".".join([*loc, rule.path]) if rule.path else ".".join(loc), rule.message)
+        return (".".join([*loc, rule.path]) if rule.path else ".".join(loc),
+                shorten(rule.message, MAX_MESSAGE))
     names = []  # the field path: stop at list indices and pydantic's union/function tags
     for part in loc:
         if part.isdigit() or "[" in part or part in ("function-after", "function-before"):
@@ -165,24 +211,24 @@ def _config_error(exc: ValidationError, data: Any) -> ConfigError:
         cls = parent.annotation if parent is not None else Config
         keys = [n for n, _ in file_fields(cls)]
         where = ".".join(names[:-1]) or "config"
-        hint = did_you_mean(names[-1], keys) if names else ""
-        return ConfigError(path, f"unknown key in {where}{hint}; allowed keys: {', '.join(keys)}")
+        hint = did_you_mean(names[-1], keys) if names and len(names[-1]) <= MAX_SHOWN else ""
+        return (path, f"unknown key in {where}{hint}; allowed keys: {', '.join(keys)}")
     value = _lookup(data, names)
     info = _field_at(names)
     if info is not None and _is_model(info.annotation):
         allowed = ", ".join(n for n, _ in file_fields(info.annotation))
-        return ConfigError(path, f"got {value!r}, expected a mapping with keys {allowed}")
-    allowed = allowed_text(info) if info is not None else _clean(err["msg"])
+        return (path, f"got {shown(value)}, expected a mapping with keys {allowed}")
+    allowed = allowed_text(info) if info is not None else shorten(_clean(err["msg"]), MAX_MESSAGE)
     extra = info.json_schema_extra if info is not None else None
     if err["type"] in ("greater_than", "greater_than_equal", "less_than", "less_than_equal") and \
             not (isinstance(extra, dict) and "allowed" in extra):
-        return ConfigError(path, f"got {value!r}, out of range: allowed {_range_text(info)}"
-                           if info is not None else f"got {value!r}: {_clean(err['msg'])}")
+        return (path, f"got {shown(value)}, out of range: allowed {_range_text(info)}"
+                if info is not None else f"got {shown(value)}: {allowed}")
     if err["type"] == "finite_number":
-        return ConfigError(path, f"got {value!r}, expected a finite number")
+        return (path, f"got {shown(value)}, expected a finite number")
     if err["type"] == "literal_error":
-        return ConfigError(path, f"got {value!r}, allowed: {allowed}")
-    return ConfigError(path, f"got {value!r}, expected {allowed}")
+        return (path, f"got {shown(value)}, allowed: {allowed}")
+    return (path, f"got {shown(value)}, expected {allowed}")
 
 
 def from_dict(data: Any, *, check_env: bool = True) -> Config:
@@ -230,7 +276,7 @@ def resume_changes(saved: Config, new: Config) -> list[str]:
     a, b = _flat(to_dict(saved)), _flat(to_dict(new))
 
     missing = object()
-    return [f"{key}: {a.get(key, '(unset)')!r} -> {b.get(key, '(unset)')!r}"
+    return [f"{key}: {shown(a.get(key, '(unset)'))} -> {shown(b.get(key, '(unset)'))}"
             for key in sorted(a.keys() | b.keys())
             if a.get(key, missing) != b.get(key, missing) and not _may_change(key)]
 

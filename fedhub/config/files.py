@@ -1,5 +1,10 @@
 """Configs as files: `--set` overrides, the built-in configs, loading YAML (size and syntax
-checked) and writing it back (`dump`, the commented `fedhub init` file)."""
+checked) and writing it back (`dump`, the commented `fedhub init` file).
+
+`read_text` is how a YAML file a user wrote is read (a config, a sweep spec: size, binary,
+UTF-8), `load_yaml` (fedhub.configs) how its text and every `--set` value is parsed (a key
+given twice, alias bombs, depth, huge integers), and `_yaml_error` how a refusal of either
+becomes a `ConfigError` naming the file."""
 
 from __future__ import annotations
 
@@ -10,9 +15,9 @@ from typing import Any
 
 import yaml
 
-from fedhub.config.describe import allowed_text, file_fields, from_dict
+from fedhub.config.describe import allowed_text, file_fields, from_dict, shorten, shown
 from fedhub.config.schema import DQN_DERIVED, MAX_FILE_BYTES, Config, ConfigError
-from fedhub.configs import DuplicateKeyError, load_yaml  # noqa: F401 (re-exported)
+from fedhub.configs import DuplicateKeyError, YamlLimitError, load_yaml  # noqa: F401 (re-exported)
 
 # ---------------------------------------------------------------------------------------------
 # Overrides, built-in configs, loading, dumping
@@ -22,21 +27,32 @@ from fedhub.configs import DuplicateKeyError, load_yaml  # noqa: F401 (re-export
 def parse_override(text: str) -> tuple[list[str], Any]:
     """Parse `a.b=c` into (["a", "b"], c) with c read as a YAML scalar (1, 1e-3, true, [1, 2])."""
     if "=" not in text:
-        raise ConfigError("", f"override {text!r} is not of the form key.path=value")
+        raise ConfigError("", f"override {shown(text)} is not of the form key.path=value")
     key, raw = text.split("=", 1)
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
-        raise ConfigError(key, f"override {text!r}: empty key path")
+        raise ConfigError(shorten(key), f"override {shown(text)}: empty key path")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = copy.deepcopy(_override_value(raw)) if raw.strip() else ""
     except yaml.YAMLError as exc:
-        raise ConfigError(key, f"value {raw!r} is not valid YAML: {exc}") from None
+        raise ConfigError(shorten(key), _yaml_error(exc, f"value {shown(raw)}")) from None
     return key.split("."), value
+
+
+@functools.lru_cache(maxsize=1024)
+def _override_value(raw: str) -> Any:
+    """An override's value, parsed once per process (a sweep sets the same values in many
+    trials; the caller copies it)."""
+    return load_yaml(raw)
 
 
 def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...] = ()) -> dict:
     """Return a copy of `data` with every `a.b=c` override set (creating mappings as needed)."""
-    data = copy.deepcopy(data) if data else {}
+    return _apply(copy.deepcopy(data) if data else {}, overrides)
+
+
+def _apply(data: dict, overrides: list[str] | tuple[str, ...] = ()) -> dict:
+    """`apply_overrides` on `data` itself (a copy the caller owns)."""
     for text in overrides or ():
         parts, value = parse_override(text)
         node = data
@@ -45,8 +61,9 @@ def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...] = ()) -> 
             if nxt is None:
                 nxt = node[part] = {}
             if not isinstance(nxt, dict):
-                raise ConfigError(".".join(parts[: i + 1]), f"is {nxt!r}, not a mapping; cannot set "
-                                  f"{'.'.join(parts)}")
+                raise ConfigError(shorten(".".join(parts[: i + 1])),
+                                  f"is {shown(nxt)}, not a mapping; cannot set "
+                                  f"{shorten('.'.join(parts))}")
             node = nxt
         node[parts[-1]] = value
     return data
@@ -68,24 +85,37 @@ def resolve(name_or_path: str | Path) -> Path:
     key = p.name[:-5] if p.name.endswith(".yaml") else p.name
     if str(name_or_path) in builtins or (p.parent == Path("configs") and key in builtins):
         return builtins[key]
-    raise ConfigError("", f"no config file {str(p)!r} and no built-in config of that name; "
+    raise ConfigError("", f"no config file {shown(str(p))} and no built-in config of that name; "
                       f"built-in: {', '.join(builtins)}")
+
+
+def _yaml_error(exc: yaml.YAMLError, what: str) -> str:
+    """The message of YAML that `load_yaml` refused, about `what` (a file, a `--set` value):
+    "<what>: <why>" when it broke one of the reader's rules (a key given twice, a bound),
+    "<what> is not valid YAML: <why>" for the rest."""
+    if isinstance(exc, (DuplicateKeyError, YamlLimitError)):
+        return f"{what}: {exc}"
+    return f"{what} is not valid YAML: {exc}"
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    """YAML text as data (`load_yaml`); a refusal is a ConfigError naming `source`."""
+    try:
+        return load_yaml(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError("", _yaml_error(exc, source)) from None
 
 
 def _read_yaml(text: str, source: str) -> dict:
     try:
         data = copy.deepcopy(_parsed(text))  # the caller may change it (overrides)
-    except DuplicateKeyError as exc:
-        raise ConfigError("", f"{source}: {exc}") from None
     except yaml.YAMLError as exc:
-        raise ConfigError("", f"{source} is not valid YAML: {exc}") from None
+        raise ConfigError("", _yaml_error(exc, source)) from None
     if data is None:
         return {}
     if not isinstance(data, dict):
         raise ConfigError("", f"{source} must hold a mapping at the top level, got {type(data).__name__}")
     return data
-
-
 
 
 @functools.lru_cache(maxsize=32)
@@ -94,27 +124,46 @@ def _parsed(text: str):
     return load_yaml(text)
 
 
-def _read_file(p: Path) -> str:
+def read_text(path: str | Path, what: str = "config") -> str:
+    """The text of a YAML file a user wrote (`what`: a config, a sweep spec): a ConfigError
+    naming the file when it cannot be read, is a folder, is larger than `MAX_FILE_BYTES`, is
+    binary (NUL bytes) or is not UTF-8. The one reader of the files `load_yaml` parses."""
+    p = Path(path)
+    name = shown(str(p))
     try:
         if p.is_dir():
-            raise ConfigError("", f"{str(p)!r} is a directory, not a config file")
+            raise ConfigError("", f"{name} is a directory, not a {what} file")
         size = p.stat().st_size
         if size > MAX_FILE_BYTES:
-            raise ConfigError("", f"{str(p)!r} is {size:,} bytes; a config file is at most "
+            raise ConfigError("", f"{name} is {size:,} bytes; a {what} file is at most "
                               f"{MAX_FILE_BYTES:,} (is it the right file?)")
-        raw = p.read_bytes()
+        with open(p, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)  # bounded: a pipe or /dev/zero has no size
     except OSError as exc:
-        raise ConfigError("", f"cannot read config {str(p)!r}: {exc.strerror}") from None
+        raise ConfigError("", f"cannot read {what} {name}: {exc.strerror}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError("", f"{name} is more than {MAX_FILE_BYTES:,} bytes; a {what} file is "
+                          f"at most {MAX_FILE_BYTES:,} (is it the right file?)")
     if b"\x00" in raw:
-        raise ConfigError("", f"{str(p)!r} is a binary file, not a YAML config")
+        raise ConfigError("", f"{name} is a binary file, not a YAML {what}")
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ConfigError("", f"{str(p)!r} is not UTF-8 text ({exc.reason} at byte {exc.start}); "
-                          "a config is a YAML text file") from None
+        raise ConfigError("", f"{name} is not UTF-8 text ({exc.reason} at byte {exc.start}); "
+                          f"a {what} is a YAML text file") from None
+
+
+def read_yaml_file(path: str | Path, what: str = "config") -> Any:
+    """A YAML file a user wrote, as data (`read_text`, then `parse_yaml`): every refusal a
+    ConfigError naming the file."""
+    return parse_yaml(read_text(path, what), str(path))
+
+
+def _read_file(p: Path) -> str:
+    text = read_text(p, "config")
     if _only_comments(text):
-        raise ConfigError("", f"{str(p)!r} is empty; write '{{}}' to run on the defaults, or "
-                              "start from `fedhub init`")
+        raise ConfigError("", f"{shown(str(p))} is empty; write '{{}}' to run on the defaults, "
+                              "or start from `fedhub init`")
     return text
 
 
@@ -125,7 +174,7 @@ def _only_comments(text: str) -> bool:
 def loads(text: str, overrides: list[str] | tuple[str, ...] = (), *, name: str = "",
           check_env: bool = True) -> Config:
     """Parse YAML text (plus overrides) into a validated Config."""
-    data = apply_overrides(_read_yaml(text, "config"), overrides)
+    data = _apply(_read_yaml(text, "config"), overrides)  # _read_yaml's data is a copy
     cfg = from_dict(data, check_env=check_env)
     if not cfg.run.name and name:
         cfg.run.name = name
@@ -139,7 +188,7 @@ def load(path: str | Path | None, overrides: list[str] | tuple[str, ...] = (), *
     if path is None:
         return loads("", overrides, name="default", check_env=check_env)
     p = resolve(path)
-    data = apply_overrides(_read_yaml(_read_file(p), str(path)), overrides)
+    data = _apply(_read_yaml(_read_file(p), str(path)), overrides)  # _read_yaml's data is a copy
     cfg = from_dict(data, check_env=check_env)
     if not cfg.run.name:
         cfg.run.name = p.stem

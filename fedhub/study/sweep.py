@@ -7,6 +7,12 @@ Layout of DIR:
     DIR/trials/<id>/result.json    written once the trial finished: its row and curves, or its error
     DIR/results.csv, results.jsonl one row per finished trial (the columns: `columns(spec)`)
 
+DIR is the sweep's own, as a run dir is the run's: DIR and DIR/trials/ are 0700, every file the
+sweep writes 0600 (`fedhub.journal.rundir`'s rules). A trial's folder is DIR/trials/<id> and
+nowhere else (`trial_dir`: the id is one safe name, the folder no symbolic link): the sweep
+deletes and writes trial folders, so one that would resolve elsewhere is refused
+(`TrialDirError`, an OSError the command line reports with exit 2), never deleted.
+
 Resuming: a trial whose result.json says "ok" is skipped; a failed trial, or a run dir without
 result.json (torn: the sweep was killed while it ran), is deleted and run again. result.json is
 each trial's commit point: the tables are rebuilt from them when a sweep starts and at its end,
@@ -29,6 +35,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import csv
+import errno
 import io
 import json
 import multiprocessing as mp
@@ -41,6 +48,7 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
+from fedhub.journal import rundir
 from fedhub.study.results import COLUMNS, DESIGN
 from fedhub.study.spec import Spec, Trial
 
@@ -127,8 +135,46 @@ def _max_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+class TrialDirError(OSError):
+    """A trial's folder that would not be its own folder inside DIR/trials/ (refused: the sweep
+    deletes and writes trial folders). An OSError: `fedhub` reports it without a traceback."""
+
+    def __str__(self) -> str:
+        return f"{self.filename}: {self.strerror}"
+
+
+def trial_dir(out: Path, trial: Trial) -> Path:
+    """DIR/trials/<id>, the trial's folder: refused (`TrialDirError`) unless the id is one plain
+    file name (`fedhub.study.spec.trial_id` makes one), the folder is not a symbolic link and it
+    resolves directly inside DIR/trials/. The one rule of where a sweep deletes and writes."""
+    root = Path(out) / "trials"
+    tid = trial.id
+    if (not isinstance(tid, str) or tid in ("", ".", "..") or any(c in tid for c in "/\\\0")
+            or Path(tid).name != tid):
+        raise TrialDirError(errno.EINVAL, f"trial id {str(tid)[:200]!r} is not a plain file name, "
+                            f"so its folder would not be one of trials/; refused, nothing deleted",
+                            str(root))
+    d = root / tid
+    if d.is_symlink():
+        why = f"is a symbolic link (to {os.readlink(d)!r})"
+    elif d.resolve().parent != root.resolve():
+        why = f"resolves to {str(d.resolve())!r}, outside trials/"
+    else:
+        return d
+    raise TrialDirError(errno.EEXIST, f"trial folder {why}; a trial's folder is a folder of its "
+                        f"own in trials/ (refused, nothing deleted): remove it, or use another "
+                        f"--out", str(d))
+
+
 def _result_path(out: Path, trial: Trial) -> Path:
-    return out / "trials" / trial.id / "result.json"
+    return trial_dir(out, trial) / "result.json"
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Write `path` anew as a 0600 file (a leftover of another mode is replaced, not reused)."""
+    path.unlink(missing_ok=True)
+    with open(path, "w", newline="", opener=rundir.private_opener) as f:
+        f.write(text)
 
 
 def read_result(out: Path, trial: Trial) -> dict | None:
@@ -143,22 +189,23 @@ def write_result(out: Path, trial: Trial, res: dict) -> None:
     """DIR/trials/<id>/result.json, atomically (a crash leaves the old one or none): the trial's
     result as `execute_trial` returns it, with the trial's identity."""
     p = _result_path(out, trial)
-    p.parent.mkdir(parents=True, exist_ok=True)
+    rundir.make_private_dir(p.parent)
     tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps({"trial": trial.id, "grid": trial.grid, "seed": trial.seed,
-                               "base": trial.base, "overrides": list(trial.overrides), **res},
-                              default=str))
+    _write_private(tmp, json.dumps({"trial": trial.id, "grid": trial.grid, "seed": trial.seed,
+                                    "base": trial.base, "overrides": list(trial.overrides), **res},
+                                   default=str))
     os.replace(tmp, p)
 
 
 def pending(spec: Spec, out: Path) -> list[Trial]:
-    """The trials still to run; failed or torn run dirs are cleared for their rerun."""
+    """The trials still to run; failed or torn run dirs are cleared for their rerun. Every
+    trial's folder is checked (`trial_dir`) before any is deleted."""
+    dirs = [(t, trial_dir(out, t)) for t in spec.trials()]
     todo = []
-    for t in spec.trials():
+    for t, rd in dirs:
         res = read_result(out, t)
         if res is not None and res.get("status") == "ok":
             continue
-        rd = out / "trials" / t.id
         if rd.exists():
             shutil.rmtree(rd)
         todo.append(t)
@@ -186,15 +233,16 @@ def write_tables(spec: Spec, out: Path) -> list[dict]:
     """DIR/results.csv and DIR/results.jsonl from the trials' results (in spec order)."""
     rows = result_rows(spec, out)
     cols = columns(spec)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow(_cells(r, cols))
     tmp = out / "results.csv.tmp"
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow(_cells(r, cols))
+    _write_private(tmp, buf.getvalue())
     os.replace(tmp, out / "results.csv")
     tmp = out / "results.jsonl.tmp"
-    tmp.write_text("".join(json.dumps({k: r.get(k) for k in cols}) + "\n" for r in rows))
+    _write_private(tmp, "".join(json.dumps({k: r.get(k) for k in cols}) + "\n" for r in rows))
     os.replace(tmp, out / "results.jsonl")
     return rows
 
@@ -209,7 +257,7 @@ def append_row(spec: Spec, out: Path, trial: Trial, res: dict) -> None:
     csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore").writerow(_cells(row, cols))
     for name, text in (("results.csv", buf.getvalue()),
                        ("results.jsonl", json.dumps({k: row.get(k) for k in cols}) + "\n")):
-        with open(out / name, "a", newline="") as f:
+        with open(out / name, "a", newline="", opener=rundir.private_opener) as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
@@ -303,12 +351,20 @@ def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
 
 
 def run_sweep(spec: Spec, out: Path, engine, *, progress: bool = True, echo=print) -> dict:
-    """Run the spec's pending trials with `engine`; returns counts and the failures."""
-    out = Path(out)
-    (out / "trials").mkdir(parents=True, exist_ok=True)
+    """Run the spec's pending trials with `engine`; returns counts and the failures. What the
+    sweep creates is private (DIR and DIR/trials/ 0700, files 0600: `rundir.private_umask`
+    while it runs, which its local workers' forkserver inherits)."""
+    with rundir.private_umask():
+        return _run_sweep(spec, Path(out), engine, progress=progress, echo=echo)
+
+
+def _run_sweep(spec: Spec, out: Path, engine, *, progress: bool, echo) -> dict:
+    rundir.make_private_dir(out)
+    rundir.make_private_dir(out / "trials")
     spec_copy = out / "spec.yaml"
     if not spec_copy.exists():
         shutil.copyfile(spec.path, spec_copy)
+    os.chmod(spec_copy, rundir.FILE_MODE)
     total = len(spec.trials())
     todo = pending(spec, out)
     stats = {"total": total, "skipped": total - len(todo), "ran": 0, "failed": [], "wall_s": 0.0}
@@ -320,7 +376,7 @@ def run_sweep(spec: Spec, out: Path, engine, *, progress: bool = True, echo=prin
          + (f" ({stats['skipped']} already finished)" if stats["skipped"] else ""))
     write_tables(spec, out)  # the tables as the results say, once; then one append per trial
     t0 = time.time()
-    jobs = [(t, str((out / "trials" / t.id).resolve())) for t in longest_first(spec, todo)]
+    jobs = [(t, str(trial_dir(out, t).resolve())) for t in longest_first(spec, todo)]
     bar = _Bar(total, stats["skipped"], enabled=progress)
 
     def on_start(trial):
