@@ -97,6 +97,42 @@ def test_sweep_runs_a_2x1_grid_and_resumes(tmp_path, capsys):
         assert len(list(csv.DictReader(f))) == 2
 
 
+def test_a_finished_trial_whose_spec_or_base_changed_runs_again(tmp_path, capsys):
+    import shutil
+
+    base = tmp_path / "base.yaml"
+    shutil.copyfile(SMOKE, base)
+    p = write_spec(tmp_path / "s.yaml", base=str(base))
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(p), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    trials = sorted(d.name for d in (out / "trials").iterdir())
+
+    def rounds() -> list[str]:
+        with open(out / "results.csv") as f:
+            return [r["rounds"] for r in csv.DictReader(f)]
+
+    assert rounds() == ["3", "3"]
+    # Execute 1: the spec's set changed (3 -> 4 rounds): every trial is another trial now
+    capsys.readouterr()
+    p4 = write_spec(tmp_path / "s4.yaml", base=str(base),
+                    set={**TINY_SET, "run.rounds": 4, "protocol.eval_every": 4})
+    assert cli.main(["sweep", str(p4), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    said = capsys.readouterr().out
+    # Assert: run again, said so, the tables and the spec copy those of this spec
+    assert "2 finished trials run again" in said and "overrides changed" in said
+    assert rounds() == ["4", "4"]
+    assert (out / "spec.yaml").read_text() == p4.read_text()
+    # Execute 2: the base file edited under the same spec
+    base.write_text(base.read_text().replace("seed: 7", "seed: 8", 1))
+    assert cli.main(["sweep", str(p4), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    assert "was edited" in capsys.readouterr().out
+    # Control: nothing changed, nothing runs again
+    assert cli.main(["sweep", str(p4), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    again = capsys.readouterr().out
+    assert "all 2 trials finished" in again and "run again" not in again
+    assert sorted(d.name for d in (out / "trials").iterdir()) == trials
+
+
 @pytest.mark.parametrize("to", ["group", "parent"])
 def test_ctrl_c_stops_a_sweep_with_a_line_not_a_traceback_and_leaves_no_worker(tmp_path, to):
     # (to the parent only, as `kill -INT PID` does: its worker never sees the interrupt and

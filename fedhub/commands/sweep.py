@@ -80,8 +80,8 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the clean-up
         done = sum(1 for t in spec.trials() if sweep.read_result(Path(args.out), t) is not None)
         print(f"\nfedhub sweep: interrupted; {done} of {len(spec.trials())} trials have a result. "
-              f"Run the same command again to go on (results are kept, trials in flight resume "
-              f"from their run dirs)", file=sys.stderr)
+              f"Run the same command again to go on (finished results are kept; the trials that "
+              f"were in flight start again from their first round)", file=sys.stderr)
         return 130
     finally:
         getattr(engine, "close", lambda: None)()

@@ -13,8 +13,10 @@ nowhere else (`trial_dir`: the id is one safe name, the folder no symbolic link)
 deletes and writes trial folders, so one that would resolve elsewhere is refused
 (`TrialDirError`, an OSError the command line reports with exit 2), never deleted.
 
-Resuming: a trial whose result.json says "ok" is skipped; a failed trial, or a run dir without
-result.json (torn: the sweep was killed while it ran), is deleted and run again. result.json is
+Resuming: a trial whose result.json says "ok" and was made from the same trial (base config
+path and content, overrides) is skipped; a failed trial, one whose spec or base config changed
+since it ran (`stale`), or a run dir without result.json (torn: the sweep was killed while it
+ran), is deleted and run again. result.json is
 each trial's commit point: the tables are rebuilt from them when a sweep starts and at its end,
 and in between each finished trial appends its row (O(1) per trial).
 
@@ -36,6 +38,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import csv
 import errno
+import hashlib
 import io
 import json
 import multiprocessing as mp
@@ -192,20 +195,47 @@ def write_result(out: Path, trial: Trial, res: dict) -> None:
     rundir.make_private_dir(p.parent)
     tmp = p.with_name(p.name + ".tmp")
     _write_private(tmp, json.dumps({"trial": trial.id, "grid": trial.grid, "seed": trial.seed,
-                                    "base": trial.base, "overrides": list(trial.overrides), **res},
-                                   default=str))
+                                    "base": trial.base, "overrides": list(trial.overrides),
+                                    "base_sha256": _base_sha(trial.base), **res}, default=str))
     os.replace(tmp, p)
 
 
-def pending(spec: Spec, out: Path) -> list[Trial]:
-    """The trials still to run; failed or torn run dirs are cleared for their rerun. Every
-    trial's folder is checked (`trial_dir`) before any is deleted."""
+def _base_sha(base: str) -> str | None:
+    """sha256 of a trial's base config file as it is now (None: it cannot be read)."""
+    try:
+        return hashlib.sha256(Path(base).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def stale(res: dict, trial: Trial) -> str | None:
+    """Why a finished result is not this trial's any more (its spec's overrides or its base
+    config changed since it ran), or None. A result from before the base's hash was kept is
+    judged by its overrides alone."""
+    if res.get("overrides") is not None and list(res["overrides"]) != list(trial.overrides):
+        return "its overrides changed"
+    if res.get("base") is not None and str(res["base"]) != str(trial.base):
+        return "its base config changed"
+    sha = res.get("base_sha256")
+    if sha is not None and sha != _base_sha(trial.base):
+        return f"its base config {trial.base} was edited"
+    return None
+
+
+def pending(spec: Spec, out: Path, changed: list | None = None) -> list[Trial]:
+    """The trials still to run; failed, torn or stale (`stale`: appended to `changed` as
+    (trial id, why)) run dirs are cleared for their rerun. Every trial's folder is checked
+    (`trial_dir`) before any is deleted."""
     dirs = [(t, trial_dir(out, t)) for t in spec.trials()]
     todo = []
     for t, rd in dirs:
         res = read_result(out, t)
         if res is not None and res.get("status") == "ok":
-            continue
+            why = stale(res, t)
+            if why is None:
+                continue
+            if changed is not None:
+                changed.append((t.id, why))
         if rd.exists():
             shutil.rmtree(rd)
         todo.append(t)
@@ -329,7 +359,7 @@ class LocalEngine:
                             submit()
                 except BaseException:
                     # Not the pool's exit, which waits for every trial in flight: end the
-                    # workers now (their trials resume from their run dirs).
+                    # workers now (their trials run again from the start next time).
                     _stop_workers(pool)
                     raise
                 if not broken:
@@ -362,11 +392,17 @@ def _run_sweep(spec: Spec, out: Path, engine, *, progress: bool, echo) -> dict:
     rundir.make_private_dir(out)
     rundir.make_private_dir(out / "trials")
     spec_copy = out / "spec.yaml"
-    if not spec_copy.exists():
-        shutil.copyfile(spec.path, spec_copy)
-    os.chmod(spec_copy, rundir.FILE_MODE)
+    tmp = spec_copy.with_name(spec_copy.name + ".tmp")  # the spec as run: this one, now
+    shutil.copyfile(spec.path, tmp)
+    os.chmod(tmp, rundir.FILE_MODE)
+    os.replace(tmp, spec_copy)
     total = len(spec.trials())
-    todo = pending(spec, out)
+    changed: list[tuple[str, str]] = []
+    todo = pending(spec, out, changed)
+    if changed:
+        tid, why = changed[0]
+        echo(f"fedhub sweep: {len(changed)} finished trials run again: their trial changed since "
+             f"they ran (first: {tid}: {why})")
     stats = {"total": total, "skipped": total - len(todo), "ran": 0, "failed": [], "wall_s": 0.0}
     if not todo:
         write_tables(spec, out)
