@@ -484,3 +484,15 @@ def test_a_real_sweep_trial_is_private_end_to_end(tmp_path):
     assert _mode(rd / "result.json") == 0o600 and _mode(out / "results.csv") == 0o600
     assert all(_mode(p) & 0o077 == 0 for p in rd.rglob("*")), \
         [(str(p), oct(_mode(p))) for p in rd.rglob("*") if _mode(p) & 0o077]
+
+
+def test_init_params_are_read_by_the_configs_yaml_reader(tmp_path, capsys):
+    deep = "[" * 200 + "]" * 200
+    rc = cli.main(["init", "--world", "gymnasium.envs.classic_control:CartPoleEnv",
+                   "--param", f"x={deep}", "--out", str(tmp_path / "w.yaml")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "nested more than" in err and "Traceback" not in err
+    assert not (tmp_path / "w.yaml").exists()
+    rc = cli.main(["init", "--world", "gymnasium.envs.classic_control:CartPoleEnv",
+                   "--param", "render_mode=rgb_array", "--out", str(tmp_path / "ok.yaml")])
+    assert rc == 0 and "render_mode: rgb_array" in (tmp_path / "ok.yaml").read_text()

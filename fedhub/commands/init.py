@@ -91,14 +91,13 @@ def run(args: argparse.Namespace) -> int:
         if args.world:
             if args.name:
                 raise config.ConfigError("", "give a built-in NAME or --world, not both")
-            import yaml
-
             params = {}
             for item in args.param:
-                key, sep, raw = item.partition("=")
-                if not sep or not key.strip():
-                    raise config.ConfigError("", f"--param {item!r} is not KEY=VALUE")
-                params[key.strip()] = yaml.safe_load(raw) if raw.strip() else ""
+                key, sep, _raw = item.partition("=")
+                if not sep or not key.strip() or "." in key:
+                    raise config.ConfigError("", f"--param {item[:80]!r} is not KEY=VALUE")
+                # Read as `--set` reads a value (the config's one YAML reader and its bounds).
+                _path, params[key.strip()] = config.parse_override(item)
             text = render_world(args.world, params)
         else:
             text = render(args.name)
