@@ -35,6 +35,7 @@ _NOBLOCK = zmq.NOBLOCK
 _SNDMORE = zmq.SNDMORE
 _is_call_header = protocol.is_call_header
 _authenticated = protocol.authenticated
+_COPY_HEADER_BELOW = 64 * 1024  # bytes: a header frame up to this is copied out before the token check
 _FRAMES_CAP = codec.MAX_FRAMES + 2  # routing id + header + array frames
 
 
@@ -210,7 +211,8 @@ class ActorServer:
             self.reject(what)
             self.reply_error(ident, None, "MessageTooLarge", what)
             return
-        head = frames[1] = bytes(head)  # within max_header: small
+        if not isinstance(head, bytes):
+            head = frames[1] = bytes(head)  # within max_header: small
         if not _is_call_header(head):
             self.reject("envelope does not start with v and kind='call'")
             self.reply_error(ident, None, "ProtocolError", "an actor accepts only calls: the "
@@ -279,7 +281,10 @@ class ActorServer:
             self.reject("message without a header frame")
             return False
         head = frames[1]
-        buf = head.buffer if hasattr(head, "buffer") else memoryview(head)  # not copied yet
+        # A large header is compared in place (an outsider's 2 GB frame is never copied); a
+        # small one, the common call, is cheaper copied out at once.
+        buf = (head.buffer if len(head) > _COPY_HEADER_BELOW else head.bytes) \
+            if hasattr(head, "buffer") else head
         token = self.token
         if token and not _authenticated(buf, token):
             self.reject("call without this run's token (not from the run)")
