@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 import pytest
-from support import ROOT
+from support import ROOT, SMOKE
 
 from fedhub import config
 
@@ -198,6 +198,22 @@ def test_memory_estimate_scales_with_the_sizes_and_passes_the_shipped_configs():
     assert e_big["total"] > e_small["total"]
     for path in CONFIGS:  # negative control: what ships is far below the limit
         assert config.estimate_memory(config.load(path))["total"] < 2**31
+
+
+def test_the_evaluation_estimate_counts_a_built_in_worlds_collision_pairs():
+    # The pairs i < j of every evaluation episode grow with eval_uavs squared: 4,096 episodes of
+    # 1,024 UAVs hold ~34 GB of them, which the estimate used to leave out (and the run died
+    # in its first evaluation).
+    from fedhub.envs import core
+
+    small = config.load(SMOKE, ["protocol.eval_uavs=8"])
+    big = config.load(SMOKE, ["protocol.eval_uavs=1024", "protocol.eval_episodes=4096"],
+                      check_env=False)
+    e = config.estimate_memory(big, obs_dim=20, n_actions=7)["evaluation"]
+    assert e >= 8 * 4096 * 1024 * 1023
+    assert e == core.flight_bytes(4096, 1024, 20, pairs=True)
+    assert config.estimate_memory(small, obs_dim=20, n_actions=7)["evaluation"] < 2**20
+    assert core.flight_bytes(16, 8, 20, pairs=False) < core.flight_bytes(16, 8, 20, pairs=True)
 
 
 def test_validate_and_up_exit_2_on_a_memory_refusal(tmp_path):

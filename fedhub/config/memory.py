@@ -53,8 +53,13 @@ def estimate_memory(cfg: Config, obs_dim: int | None = None, n_actions: int | No
     server = (2 + t.clusters) * pb
     n_learners = t.learner_pool or t.clusters * t.learner_procs
     networks = t.clusters * head + n_learners * learner + server
-    # An evaluation steps eval_episodes x eval_uavs UAVs at once (~64 float64 of state each).
-    evaluation = p.eval_episodes * p.eval_uavs * (obs_dim + 64) * 8 * 2
+    # An evaluation steps eval_episodes x eval_uavs UAVs at once (and, in a built-in world, the
+    # collision pairs of every episode: quadratic in eval_uavs).
+    from fedhub import envs
+    from fedhub.envs import core
+
+    evaluation = core.flight_bytes(p.eval_episodes, p.eval_uavs, obs_dim,
+                                   pairs=envs.is_builtin(cfg.env.name))
     total = t.clusters * replay + networks + evaluation
     return {"total": int(total), "replay_per_cluster": int(replay), "networks": int(networks),
             "evaluation": int(evaluation), "n_params": int(n_params)}

@@ -20,6 +20,19 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PositiveFloat
 from fedhub.envs import power
 
 
+def flight_bytes(instances: int, uavs: int, obs_dim: int, pairs: bool = True) -> int:
+    """Bytes `instances` episodes of `uavs` UAVs each, flown side by side, hold (an estimate):
+    ~64 float64 of state per UAV beside its observation (x2: a step's new arrays), and with
+    `pairs` (a built-in world, `VecUAVEnv`) the collision pairs i < j of every instance as two
+    int64 arrays plus the n x n temporaries `np.triu_indices` builds. The config's memory rule
+    (`estimate_memory`, the evaluation) and the commands that fly episodes (`fedhub eval`,
+    `fedhub render`) size a flight by this."""
+    total = instances * uavs * (obs_dim + 64) * 8 * 2
+    if pairs:
+        total += 8 * instances * uavs * (uavs - 1) + 10 * uavs * uavs
+    return int(total)
+
+
 class Outcome(enum.IntEnum):
     """How a UAV slot stands after a step (stored as int8 in the `outcome` column)."""
 

@@ -376,11 +376,10 @@ def flight_bytes(episodes: int, uavs: int, obs_dim: int, *, pairs: bool = True,
     the per-UAV state (its evaluation term), with `pairs` (a built-in world) the collision pairs
     of every episode (two int64 per pair i < j, and the n x n masks that find them), and
     `steps` recorded steps per UAV (`fedhub render`'s trajectories)."""
-    agents = episodes * uavs
-    total = agents * (obs_dim + 64) * 8 * 2
-    if pairs:
-        total += 8 * episodes * uavs * (uavs - 1) + 10 * uavs * uavs
-    return int(total + 2 * agents * steps * 33)  # position, exposure, active; stacked once
+    from fedhub.envs import core
+
+    flying = core.flight_bytes(episodes, uavs, obs_dim, pairs=pairs)
+    return int(flying + 2 * episodes * uavs * steps * 33)  # position, exposure, active; stacked
 
 
 def _largest(fits) -> int:
