@@ -598,3 +598,24 @@ def test_estimate_command_prints_trials_core_hours_and_the_longest(tmp_path, cap
     assert "on 64 cores" in out and "model:" in out
     assert cli.main(["sweep", str(s)]) == 2  # without --estimate, --out is required
     assert "--out: required" in capsys.readouterr().err
+
+
+def test_cost_predictions_load_one_config_per_grid_point(tmp_path, monkeypatch):
+    from fedhub.study import cost
+
+    s = spec.load_spec(write_spec(tmp_path / "s.yaml", grid={"protocol.b": [8, 256]},
+                                  seeds=[0, 1, 2]))
+    loaded = []
+    real = spec.trial_config
+    monkeypatch.setattr(spec, "trial_config", lambda b, o: loaded.append(o) or real(b, o))
+    got = cost.predictions(s.trials())
+    # Assert: 2 points, 6 trials; a point's seeds predicted alike, as each alone would be
+    assert len(loaded) == 2 and len(got) == 6
+    by_b = {}
+    for t, world, pred in got:
+        by_b.setdefault(t.grid["protocol.b"], set()).add(pred)
+        assert world == "pd_chem"
+    assert all(len(v) == 1 for v in by_b.values())
+    alone = cost.predict(real(s.trials()[-1].base, s.trials()[-1].overrides))
+    assert by_b[256] == {alone} and alone > next(iter(by_b[8]))
+    assert [t.grid["protocol.b"] for t in sweep.longest_first(s, s.trials())][:3] == [256] * 3

@@ -74,15 +74,34 @@ def predict(cfg, model: dict | None = None) -> float | None:
     return float(multiplier(cfg) * (features(cfg) @ coef))
 
 
-def estimate(spec, model: dict | None = None) -> dict:
-    """What a sweep costs by the model: trials, CPU core-hours, the longest trial, per world."""
+def predictions(trials, model: dict | None = None, *, strict: bool = True) -> list[tuple]:
+    """(trial, world, predicted CPU s or None) of each trial, one config loaded per grid point
+    (`Trial.point`: the seeds of a point cost the same). With `strict` off, a trial whose config
+    cannot be loaded or predicted gets (trial, None, None) instead of raising."""
     from fedhub.study.spec import trial_config
 
     model = model if model is not None else load_model()
-    per = []
-    for t in spec.trials():
-        cfg = trial_config(t.base, t.overrides)
-        per.append((t, cfg.env.name, predict(cfg, model)))
+    memo: dict[tuple, tuple] = {}
+    out = []
+    for t in trials:
+        got = memo.get(t.point)
+        if got is None:
+            try:
+                cfg = trial_config(t.base, t.overrides)
+                got = (cfg.env.name, predict(cfg, model))
+            except Exception:  # noqa: BLE001 - reported by the caller in strict mode
+                if strict:
+                    raise
+                got = (None, None)
+            memo[t.point] = got
+        out.append((t, *got))
+    return out
+
+
+def estimate(spec, model: dict | None = None) -> dict:
+    """What a sweep costs by the model: trials, CPU core-hours, the longest trial, per world."""
+    model = model if model is not None else load_model()
+    per = predictions(spec.trials(), model)
     known = [(t, w, s) for t, w, s in per if s is not None]
     worlds: dict[str, dict] = {}
     for _, w, s in known:

@@ -59,6 +59,12 @@ class Trial:
     def row_keys(self) -> dict:
         return {"trial": self.id, **self.grid, "seed": self.seed}
 
+    @property
+    def point(self) -> tuple:
+        """The trial without its seed (base and every other override): trials of one grid point
+        share their config but for `run.seed`, which no rule and no cost feature reads."""
+        return (self.base, tuple(o for o in self.overrides if not o.startswith("run.seed=")))
+
 
 @dataclasses.dataclass(frozen=True)
 class Spec:
@@ -254,7 +260,7 @@ def check_trials(spec: Spec) -> None:
             raise SpecError(f"{spec.path}: trials {shown(t.grid)} and {shown(ids[t.id].grid)} get "
                             f"the same id {t.id}")
         ids[t.id] = t
-        point = (t.base, tuple(o for o in t.overrides if not o.startswith("run.seed=")))
+        point = t.point
         if point in points:
             continue
         points.add(point)

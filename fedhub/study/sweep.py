@@ -297,19 +297,14 @@ def longest_first(spec: Spec, trials: list[Trial]) -> list[Trial]:
     """`trials` by predicted CPU time, longest first (spec order where the model has no
     coefficients, after the modelled ones)."""
     from fedhub.study import cost
-    from fedhub.study.spec import trial_config
 
     try:
         model = cost.load_model()
     except (OSError, ValueError):
         return list(trials)
-    keyed = []
-    for i, t in enumerate(trials):
-        try:
-            pred = cost.predict(trial_config(t.base, t.overrides), model)
-        except Exception:  # noqa: BLE001 - an unpredictable trial just runs in spec order
-            pred = None
-        keyed.append((pred is None, -(pred or 0.0), i, t))
+    # An unpredictable trial just runs in spec order (strict off).
+    keyed = [(pred is None, -(pred or 0.0), i, t)
+             for i, (t, _w, pred) in enumerate(cost.predictions(trials, model, strict=False))]
     return [t for *_, t in sorted(keyed, key=lambda k: k[:3])]
 
 
