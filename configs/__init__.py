@@ -27,6 +27,46 @@ class DuplicateKeyError(yaml.YAMLError):
     """A key given twice in one mapping of a YAML file."""
 
 
+#: The largest YAML file a user writes that fedhub reads (a config is a few kB).
+MAX_FILE_BYTES = 1 << 20
+
+
+class UnreadableFile(ValueError):
+    """A user's YAML file that cannot be read as text (`read_user_text`): the message names it."""
+
+
+def read_user_text(path, what: str = "config", name: str | None = None) -> str:
+    """The text of a YAML file a user wrote (`what`: a config, a sweep spec, an energy profile
+    file): `UnreadableFile` naming it (`name`, else the path) when it cannot be read, is a
+    folder, is larger than `MAX_FILE_BYTES`, is binary (NUL bytes) or is not UTF-8. The one
+    reader of the files `load_yaml` parses."""
+    from pathlib import Path
+
+    p = Path(path)
+    name = name or repr(str(p))
+    try:
+        if p.is_dir():
+            raise UnreadableFile(f"{name} is a directory, not a {what} file")
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise UnreadableFile(f"{name} is {size:,} bytes; a {what} file is at most "
+                                 f"{MAX_FILE_BYTES:,} (is it the right file?)")
+        with open(p, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)  # bounded: a pipe or /dev/zero has no size
+    except OSError as exc:
+        raise UnreadableFile(f"cannot read {what} {name}: {exc.strerror}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise UnreadableFile(f"{name} is more than {MAX_FILE_BYTES:,} bytes; a {what} file is "
+                             f"at most {MAX_FILE_BYTES:,} (is it the right file?)")
+    if b"\x00" in raw:
+        raise UnreadableFile(f"{name} is a binary file, not a YAML {what}")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UnreadableFile(f"{name} is not UTF-8 text ({exc.reason} at byte {exc.start}); "
+                             f"a {what} is a YAML text file") from None
+
+
 class YamlLimitError(yaml.YAMLError):
     """A YAML document past one of the reader's bounds: more than `MAX_NODES` values or deeper
     than `MAX_DEPTH` levels with its aliases expanded, an alias inside the node it names, or an

@@ -496,3 +496,16 @@ def test_init_params_are_read_by_the_configs_yaml_reader(tmp_path, capsys):
     rc = cli.main(["init", "--world", "gymnasium.envs.classic_control:CartPoleEnv",
                    "--param", "render_mode=rgb_array", "--out", str(tmp_path / "ok.yaml")])
     assert rc == 0 and "render_mode: rgb_array" in (tmp_path / "ok.yaml").read_text()
+
+
+@pytest.mark.parametrize("content, said", [(b"a" * 3_000_000, "is at most 1,048,576"),
+                                           (b"compute: default\n\xff\n", "not UTF-8"),
+                                           (b"compute: \x00", "binary file")])
+def test_an_energy_profile_file_is_read_as_a_config_is(tmp_path, capsys, content, said):
+    f = tmp_path / "profiles.yaml"
+    f.write_bytes(content)
+    rc = cli.main(["validate", str(SMOKE), "--set", f"energy.profiles={f}", "-q"])
+    err = capsys.readouterr().err
+    assert rc == 2 and said in err and "energy.profiles" in err and "Traceback" not in err
+    f.write_text("compute: default\nradio: default\n")  # control
+    assert cli.main(["validate", str(SMOKE), "--set", f"energy.profiles={f}", "-q"]) == 0

@@ -16,8 +16,14 @@ from typing import Any
 import yaml
 
 from fedhub.config.describe import allowed_text, file_fields, from_dict, shorten, shown
-from fedhub.config.schema import DQN_DERIVED, MAX_FILE_BYTES, Config, ConfigError
-from fedhub.configs import DuplicateKeyError, YamlLimitError, load_yaml  # noqa: F401 (re-exported)
+from fedhub.config.schema import DQN_DERIVED, Config, ConfigError
+from fedhub.configs import (  # noqa: F401 (re-exported)
+    DuplicateKeyError,
+    UnreadableFile,
+    YamlLimitError,
+    load_yaml,
+    read_user_text,
+)
 
 # ---------------------------------------------------------------------------------------------
 # Overrides, built-in configs, loading, dumping
@@ -127,30 +133,11 @@ def _parsed(text: str):
 def read_text(path: str | Path, what: str = "config") -> str:
     """The text of a YAML file a user wrote (`what`: a config, a sweep spec): a ConfigError
     naming the file when it cannot be read, is a folder, is larger than `MAX_FILE_BYTES`, is
-    binary (NUL bytes) or is not UTF-8. The one reader of the files `load_yaml` parses."""
-    p = Path(path)
-    name = shown(str(p))
+    binary (NUL bytes) or is not UTF-8 (`fedhub.configs.read_user_text`, the one reader)."""
     try:
-        if p.is_dir():
-            raise ConfigError("", f"{name} is a directory, not a {what} file")
-        size = p.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise ConfigError("", f"{name} is {size:,} bytes; a {what} file is at most "
-                              f"{MAX_FILE_BYTES:,} (is it the right file?)")
-        with open(p, "rb") as f:
-            raw = f.read(MAX_FILE_BYTES + 1)  # bounded: a pipe or /dev/zero has no size
-    except OSError as exc:
-        raise ConfigError("", f"cannot read {what} {name}: {exc.strerror}") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise ConfigError("", f"{name} is more than {MAX_FILE_BYTES:,} bytes; a {what} file is "
-                          f"at most {MAX_FILE_BYTES:,} (is it the right file?)")
-    if b"\x00" in raw:
-        raise ConfigError("", f"{name} is a binary file, not a YAML {what}")
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ConfigError("", f"{name} is not UTF-8 text ({exc.reason} at byte {exc.start}); "
-                          f"a {what} is a YAML text file") from None
+        return read_user_text(path, what, name=shown(str(path)))
+    except UnreadableFile as exc:
+        raise ConfigError("", str(exc)) from None
 
 
 def read_yaml_file(path: str | Path, what: str = "config") -> Any:

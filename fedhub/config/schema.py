@@ -17,14 +17,13 @@ from pydantic import (
 from fedhub.config.aggregation import AggregationConfig
 from fedhub.config.base import ConfigError, FolderName, Num, RuleError, Section
 from fedhub.config.memory import estimate_memory, gb, machine_ram
+from fedhub.configs import MAX_FILE_BYTES  # noqa: F401 (re-exported: the largest file read)
 from fedhub.protocol import rules
 from fedhub.rl.dqn_config import DQNConfig
 from fedhub.rl.replay import REPLAY_KINDS
 
 __all__ = ["ConfigError", "Num", "RuleError", "Section"]  # re-exported: defined in config.base
 
-#: The largest config file we read; a config is a few kB of YAML.
-MAX_FILE_BYTES = 1 << 20
 #: A run whose estimated memory exceeds this fraction of the machine's RAM is refused.
 MEMORY_FRACTION = 0.5
 #: Seeds feed numpy's legacy and torch's seeding too: keep them in 32 bits.

@@ -291,10 +291,12 @@ def load_profiles(name_or_path: str | os.PathLike = "default") -> Profiles:
 def _load_file(path: Path) -> Profiles:
     if not path.is_file():
         raise EnergyProfileError(f"energy profile file {str(path)!r} does not exist")
-    from fedhub.configs import load_yaml
+    from fedhub.configs import UnreadableFile, load_yaml, read_user_text
 
     try:
-        doc = load_yaml(path.read_text(encoding="utf-8")) or {}
+        doc = load_yaml(read_user_text(path, "profile")) or {}
+    except UnreadableFile as exc:
+        raise EnergyProfileError(str(exc)) from None
     except yaml.YAMLError as exc:
         raise EnergyProfileError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(doc, dict):
