@@ -127,9 +127,7 @@ def store_identity(config_digest: str, cluster: int) -> dict:
 def snapshots_in(directory: Path) -> list[tuple[int, Path]]:
     """The snapshot folders of a cluster's directory with their rounds (from their names), oldest
     first."""
-    found = [(rundir.numbered(p.name, rundir.SNAPSHOT_PREFIX), p)
-             for p in Path(directory).glob(rundir.SNAPSHOT_GLOB)]
-    return sorted((t, p) for t, p in found if t is not None)
+    return rundir.numbered_in(directory, rundir.SNAPSHOT_PREFIX)
 
 
 def _not_ours(rnd: int, path: Path, identity: dict) -> list[str]:

@@ -84,8 +84,10 @@ def _readable_rows(rep: Report, rows: list[dict]) -> list[dict]:
     return kept
 
 
-def _check_rows(rep: Report, rows: list[dict], n_clusters: int, budget: int) -> tuple[int, dict]:
-    """Rounds once and in order, one row per cluster, budget exact; returns (rounds, ucr rows)."""
+def _check_rows(rep: Report, rows: list[dict], n_clusters: int,
+                budget: int) -> tuple[int, dict, list[dict]]:
+    """Rounds once and in order, one row per cluster, budget exact; returns (rounds, ucr rows,
+    the readable rows)."""
     rows = _readable_rows(rep, rows)
     glob = [r for r in rows if r.get("kind") == "global"]
     rounds = [int(r["round"]) for r in glob]
@@ -125,7 +127,7 @@ def _check_rows(rep: Report, rows: list[dict], n_clusters: int, budget: int) -> 
         rep.problems.append(f"budget: {len(bad_budget)} cluster rounds did not use exactly B = "
                             f"{budget} (first: round {bad_budget[0][0]}, cluster {bad_budget[0][1]}, "
                             f"used {bad_budget[0][2]})")
-    return n, ucr_rows
+    return n, ucr_rows, rows
 
 
 #: Row fields that are shares (rates, ratios): null or within [0, 1].
@@ -154,13 +156,10 @@ def _check_ranges(rep: Report, rows: list[dict]) -> None:
 def _check_against_state(rep: Report, rows: list[dict], d: Path, digest: str) -> None:
     """The test success rates of the rows against the history the server committed with its
     state (`evals`: round, success), for the rounds both hold."""
-    src = rundir.newest_global(d, digest)
-    if src is None:
+    src = rundir.newest_global(d, digest)  # a complete folder: its manifest was checked
+    state = None if src is None else rundir.read_json(src / rundir.GLOBAL_STATE)
+    if not isinstance(state, dict):
         return
-    try:
-        _theta, _target, state = rundir.read_global(src)
-    except rundir.RunDirError:
-        return  # named by damaged_globals
     by_round = {r["round"]: r.get("success_rate") for r in rows if r.get("kind") == "global"}
     off = []
     for item in state.get("evals") or ():
@@ -295,13 +294,6 @@ def _check_access(rep: Report, d: Path, limit: int = 10) -> None:
             rep.problems[-1] += more
 
 
-def _stored_digest(folder: Path) -> str | None:
-    """The identity a global-model folder's server state carries, if it can be read."""
-    state = rundir.read_json(folder / rundir.GLOBAL_STATE) if folder.is_dir() else None
-    got = state.get("config_digest") if isinstance(state, dict) else None
-    return got if isinstance(got, str) else None
-
-
 def _or_none(read):
     """`read()`, or None when its file cannot be read (`_check_access` names it)."""
     try:
@@ -334,7 +326,7 @@ def verify(run_dir: str | os.PathLike) -> Report:
             rep.problems.append(f"{name}: {len(bad)} damaged lines, not JSON objects (first: "
                                 f"line {line}, byte {offset}); what they held is lost")
     rows = _or_none(rd.rows) or []
-    n, ucr_rows = _check_rows(rep, rows, n_clusters, budget)
+    n, ucr_rows, readable = _check_rows(rep, rows, n_clusters, budget)
     rep.facts.update(rounds=n, rounds_total=int(cfg.run.rounds), clusters=n_clusters, budget=budget)
     summ = _or_none(rd.summary)
     if summ is None and rd.summary_path.exists():
@@ -344,14 +336,14 @@ def verify(run_dir: str | os.PathLike) -> Report:
     rep.facts["experience_log"] = bool(cfg.replay.log_experience)
     digest = config_mod.study_digest(cfg)
     try:
-        why = rundir.lost_id(d, [x for x in (_stored_digest(g) for g in rundir.global_folders(d))
+        why = rundir.lost_id(d, [x for x in map(rundir.stored_identity, rundir.global_folders(d))
                                  if x], digest)
         if why:
             rep.problems.append(why)
         digest = rundir.identity(digest, d)
     except rundir.RunDirError as exc:
         rep.problems.append(str(exc))
-    _check_against_state(rep, _readable_rows(Report(str(d)), rows), d, digest)
+    _check_against_state(rep, readable, d, digest)
     if cfg.replay.log_experience:
         logs = {}
         for c in range(n_clusters):

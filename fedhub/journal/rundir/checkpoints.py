@@ -171,14 +171,21 @@ def global_folders(run_dir: PathLike) -> list[Path]:
             *list_checkpoints(run_dir)]
 
 
+def stored_identity(d: PathLike) -> str | None:
+    """The identity a global-model folder's server state carries (`rundir.identity`), or None
+    (none kept, or its state cannot be read)."""
+    state = read_json(Path(d) / GLOBAL_STATE)
+    theirs = state.get("config_digest") if isinstance(state, dict) else None
+    return theirs if isinstance(theirs, str) else None
+
+
 def _foreign(d: Path, digest: str | None) -> str | None:
     """Why a complete global-model folder is not this run's (its server state names another
     identity, `rundir.identity`: the config digest and the run's id), or None. A folder without
     one (written before digests were kept) is taken as the run's."""
     if digest is None:
         return None
-    state = read_json(d / GLOBAL_STATE)
-    theirs = state.get("config_digest") if isinstance(state, dict) else None
+    theirs = stored_identity(d)
     if theirs is None or theirs == digest:
         return None
     return (f"made by another run or config (identity {theirs}; this run's is {digest}: its "
@@ -253,9 +260,14 @@ def _read_group(d: PathLike, prefix: str) -> dict:
 def list_checkpoints(run_dir: PathLike) -> list[Path]:
     """The checkpoint folders of a run, oldest first (only `round-<t>` names: a copy such as
     `round-000007.bak` is no checkpoint; `stray_checkpoints` names them)."""
-    found = [(numbered(p.name, CHECKPOINT_PREFIX), p)
-             for p in checkpoints_dir(run_dir).glob(f"{CHECKPOINT_PREFIX}*")]
-    return [p for t, p in sorted((t, p) for t, p in found if t is not None)]
+    return [p for _t, p in numbered_in(checkpoints_dir(run_dir), CHECKPOINT_PREFIX)]
+
+
+def numbered_in(directory: PathLike, prefix: str) -> list[tuple[int, Path]]:
+    """(t, path) of the entries `<prefix><t>` of `directory` (`numbered`), by t: checkpoints,
+    a cluster's snapshots."""
+    found = [(numbered(p.name, prefix), p) for p in Path(directory).glob(f"{prefix}*")]
+    return sorted((t, p) for t, p in found if t is not None)
 
 
 def stray_checkpoints(run_dir: PathLike) -> list[Path]:

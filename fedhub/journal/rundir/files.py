@@ -127,11 +127,7 @@ def _torn_tail(data: bytes) -> int:
     if data.endswith(b"\n") or not data:
         return len(data)
     start = data.rfind(b"\n") + 1
-    try:
-        obj = json.loads(data[start:])
-    except ValueError:
-        obj = None
-    return len(data) if isinstance(obj, dict) else start
+    return len(data) if _object(data[start:]) is not None else start
 
 
 def damaged_lines(path: PathLike) -> list[tuple[int, int]]:
@@ -142,32 +138,34 @@ def damaged_lines(path: PathLike) -> list[tuple[int, int]]:
         data = Path(path).read_bytes()
     except OSError:
         return []
-    out, offset = [], 0
-    end = _torn_tail(data)
-    for i, line in enumerate(data[:end].split(b"\n")):
-        if line.strip():
-            try:
-                ok = isinstance(json.loads(line), dict)
-            except ValueError:
-                ok = False
-            if not ok:
-                out.append((i + 1, offset))
-        offset += len(line) + 1
-    return out
+    return [(number, offset) for number, offset, _line, obj in _numbered_lines(data[:_torn_tail(data)])
+            if obj is None]
 
 
 # ---- reading --------------------------------------------------------------------------------
 
 
+def _object(line: bytes) -> dict[str, Any] | None:
+    """The JSON object a line holds, else None."""
+    try:
+        obj = json.loads(line)
+    except ValueError:
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def _numbered_lines(data: bytes) -> Iterator[tuple[int, int, bytes, dict[str, Any] | None]]:
+    """(line number from 1, byte offset, line, its JSON object or None) of every non-blank line."""
+    offset = 0
+    for i, line in enumerate(data.split(b"\n")):
+        if line.strip():
+            yield i + 1, offset, line, _object(line)
+        offset += len(line) + 1
+
+
 def _lines(data: bytes) -> Iterator[tuple[bytes, dict[str, Any] | None]]:
-    for line in data.split(b"\n"):
-        if not line.strip():
-            continue
-        try:
-            obj = json.loads(line)
-        except ValueError:
-            obj = None
-        yield line, obj if isinstance(obj, dict) else None
+    for _number, _offset, line, obj in _numbered_lines(data):
+        yield line, obj
 
 
 def read_jsonl(path: PathLike) -> list[dict[str, Any]]:

@@ -137,9 +137,8 @@ class RunDir:
 
     def snapshots(self, cluster: int) -> list[Path]:
         """Cluster `cluster`'s replay snapshots, oldest first."""
-        found = [(names.numbered(p.name, names.SNAPSHOT_PREFIX), p)
-                 for p in self.replay_dir(cluster).glob(names.SNAPSHOT_GLOB)]
-        return [p for t, p in sorted((t, p) for t, p in found if t is not None)]
+        return [p for _t, p in checkpoints.numbered_in(self.replay_dir(cluster),
+                                                        names.SNAPSHOT_PREFIX)]
 
     def clusters(self) -> list[int]:
         """The clusters that have a replay folder, in numeric order."""

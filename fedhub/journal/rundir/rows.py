@@ -36,8 +36,7 @@ MANIFEST = generations.MANIFEST  # named by the commit protocol, which writes ev
 #: what a restarted server and `--resume` continue from.
 STATE = "state"
 EXPERIENCE_LOG = "experience.log"  # in replay/c<c>/ (fedhub.journal.explog's format)
-SNAPSHOT_PREFIX = "snapshot-"
-SNAPSHOT_GLOB = SNAPSHOT_PREFIX + "*"       # in replay/c<c>/: `snapshot_name(t)`, a folder generation
+SNAPSHOT_PREFIX = "snapshot-"       # in replay/c<c>/: `snapshot_name(t)`, a folder generation
 SNAPSHOT_NPZ = "buffer.npz"        # the buffer's arrays inside a snapshot folder
 LOCK = ".lock"
 
