@@ -208,16 +208,17 @@ def _base_sha(base: str) -> str | None:
         return None
 
 
-def stale(res: dict, trial: Trial) -> str | None:
+def stale(res: dict, trial: Trial, base_sha: str | None = None) -> str | None:
     """Why a finished result is not this trial's any more (its spec's overrides or its base
-    config changed since it ran), or None. A result from before the base's hash was kept is
-    judged by its overrides alone."""
+    config changed since it ran), or None; `base_sha`: the base's hash now, if the caller has
+    it (`_base_sha`). A result from before the base's hash was kept is judged by its overrides
+    alone."""
     if res.get("overrides") is not None and list(res["overrides"]) != list(trial.overrides):
         return "its overrides changed"
     if res.get("base") is not None and str(res["base"]) != str(trial.base):
         return "its base config changed"
     sha = res.get("base_sha256")
-    if sha is not None and sha != _base_sha(trial.base):
+    if sha is not None and sha != (base_sha if base_sha is not None else _base_sha(trial.base)):
         return f"its base config {trial.base} was edited"
     return None
 
@@ -227,11 +228,12 @@ def pending(spec: Spec, out: Path, changed: list | None = None) -> list[Trial]:
     (trial id, why)) run dirs are cleared for their rerun. Every trial's folder is checked
     (`trial_dir`) before any is deleted."""
     dirs = [(t, trial_dir(out, t)) for t in spec.trials()]
+    shas = {base: _base_sha(base) for base in {t.base for t, _rd in dirs}}  # each read once
     todo = []
     for t, rd in dirs:
         res = read_result(out, t)
         if res is not None and res.get("status") == "ok":
-            why = stale(res, t)
+            why = stale(res, t, shas[t.base])
             if why is None:
                 continue
             if changed is not None:
