@@ -37,6 +37,7 @@ CASES = [  # (mode, point, occurrence, action): one per durable thing, both ways
     ("local", "explog/write header committed", 3, "sigkill"),
     ("local", "checkpoint/rename", 1, "sigkill"),
     ("local", "meta/rename", 2, "exit"),          # summary.json, the run's last write
+    ("local", "run-id/write", 1, "sigkill"),      # the run's id, its first durable write
     ("local", "rows/cluster rows", 2, "sigkill"),  # a round's rows in part, its global row not
     ("local", "rows/diagnostics", 3, "exit"),
     ("process", "state/write global.npz", 2, "sigkill"),   # the server, restarted in place
